@@ -1,0 +1,5 @@
+import sys
+
+from mintime.cli import main
+
+sys.exit(main())

@@ -1,0 +1,92 @@
+"""Dot-reacher: a point mass moved by acceleration to the origin, in pure NumPy.
+
+A point starts at rest at a random position in [-1, 1]^2 (outside the goal region); the action
+is its acceleration in [-1, 1]^2; the state advances by semi-implicit Euler with dt = 0.2. The
+walls of the square stop the point (position clipped, that axis's velocity zeroed). The goal is
+the origin with a position and a speed tolerance (easy 0.25 / 0.1, hard 0.1 / 0.05).
+
+Thousands of times cheaper than MuJoCo: the task for fast learning tests and demos.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from mintime.envs.base import GoalEnv, check_action
+
+DT = 0.2
+
+
+class DotReacherEnv(GoalEnv):
+    """Observation (float32, 4-D): position (x, y), velocity (vx, vy)."""
+
+    def __init__(
+        self, pos_tolerance: float, vel_tolerance: float, seed: int | None = None
+    ) -> None:
+        if not pos_tolerance > 0 or not vel_tolerance > 0:
+            raise ValueError(
+                f"pos_tolerance and vel_tolerance must be positive, got "
+                f"{pos_tolerance!r}, {vel_tolerance!r}"
+            )
+        self.pos_tolerance = float(pos_tolerance)
+        self.vel_tolerance = float(vel_tolerance)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(4,), dtype=np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+        self._pos = np.zeros(2)
+        self._vel = np.zeros(2)
+        self._seed = seed
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        # The constructor's seed seeds the first reset, as a dm_control task's `random` does.
+        if seed is None and self._seed is not None:
+            seed = self._seed
+        self._seed = None
+        super().reset(seed=seed)
+        # The goal is always the origin, so keeping it needs nothing: re-draw the start.
+        while True:
+            self._pos = self.np_random.uniform(-1.0, 1.0, size=2)
+            if np.linalg.norm(self._pos) > self.pos_tolerance:
+                break
+        self._vel = np.zeros(2)
+        return self._observation(), self._info()
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        a = np.clip(check_action(action, (2,)), -1.0, 1.0)
+        self._vel = self._vel + DT * a
+        pos = self._pos + DT * self._vel
+        outside = np.abs(pos) > 1.0
+        self._pos = np.clip(pos, -1.0, 1.0)
+        self._vel[outside] = 0.0
+        info = self._info()
+        return self._observation(), float(info["goal_reached"]), False, False, info
+
+    def goal_distance(self) -> float:
+        return float(np.linalg.norm(self._pos))
+
+    def goal_reached(self) -> bool:
+        return bool(
+            np.linalg.norm(self._pos) <= self.pos_tolerance
+            and np.linalg.norm(self._vel) <= self.vel_tolerance
+        )
+
+    def _observation(self) -> np.ndarray:
+        return np.concatenate([self._pos, self._vel]).astype(np.float32)
+
+    def get_state(self) -> dict[str, Any]:
+        return {
+            "pos": self._pos.copy(),
+            "vel": self._vel.copy(),
+            "random": self.np_random.bit_generator.state,
+            "seed": self._seed,
+        }
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        self._pos = np.array(state["pos"], dtype=np.float64)
+        self._vel = np.array(state["vel"], dtype=np.float64)
+        self.np_random.bit_generator.state = state["random"]
+        self._seed = state["seed"]

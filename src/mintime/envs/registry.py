@@ -1,0 +1,158 @@
+"""The catalogue of GoalEnvs and `mintime.make`, the one way to build a task.
+
+`make(env_id, formulation="min-time", seed=None, **options)` builds a GoalEnv and wraps it in a
+formulation. Options go to whichever of the two takes them; an option neither takes, an
+unknown env id or formulation, or a bad value raise one `ValueError`.
+"""
+
+from __future__ import annotations
+
+import difflib
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+
+from mintime.envs.base import GoalEnv
+from mintime.formulations import FORMULATIONS, Formulation
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    """One registered task: how to build it and which options it takes."""
+
+    id: str
+    gym_id: str
+    description: str
+    factory: Callable[..., GoalEnv]
+    #: The env's options and their defaults.
+    options: dict[str, Any] = field(default_factory=dict)
+    #: Per formulation, defaults that differ from `options`.
+    formulation_defaults: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    def defaults_for(self, formulation: str) -> dict[str, Any]:
+        return {**self.options, **self.formulation_defaults.get(formulation, {})}
+
+
+def _reacher(target_size: float) -> Callable[..., GoalEnv]:
+    def build(**kwargs: Any) -> GoalEnv:
+        from mintime.envs.dm_control_tasks import ReacherEnv
+
+        return ReacherEnv(target_size=target_size, **kwargs)
+
+    return build
+
+
+def _ball_in_cup(**kwargs: Any) -> GoalEnv:
+    from mintime.envs.dm_control_tasks import BallInCupEnv
+
+    return BallInCupEnv(**kwargs)
+
+
+def _dot_reacher(**kwargs: Any) -> GoalEnv:
+    from mintime.envs.dot_reacher import DotReacherEnv
+
+    return DotReacherEnv(**kwargs)
+
+
+# The minimum-time Reacher ends "upon reaching the goal with near-zero velocity" (Table 1);
+# (0.5, 1.2) rad/s per joint is rounded from the bounds in the paper's released code. The
+# guiding and contact formulations reward being in the target, so they use no bound.
+_REACHER_MIN_TIME = {"min-time": {"velocity_tolerance": (0.5, 1.2)}}
+
+ENVS: dict[str, EnvSpec] = {
+    spec.id: spec
+    for spec in [
+        EnvSpec(
+            "reacher-easy", "mintime/ReacherEasy-v0",
+            "dm_control reacher, target radius 0.05",
+            _reacher(0.05), {"velocity_tolerance": None, "render_mode": None},
+            _REACHER_MIN_TIME,
+        ),
+        EnvSpec(
+            "reacher-hard", "mintime/ReacherHard-v0",
+            "dm_control reacher, target radius 0.015",
+            _reacher(0.015), {"velocity_tolerance": None, "render_mode": None},
+            _REACHER_MIN_TIME,
+        ),
+        EnvSpec(
+            "ball-in-cup", "mintime/BallInCup-v0",
+            "dm_control ball_in_cup catch: swing the ball into the cup",
+            _ball_in_cup, {"render_mode": None},
+        ),
+        EnvSpec(
+            "dot-reacher-easy", "mintime/DotReacherEasy-v0",
+            "point mass to the origin, tolerances 0.25 / 0.1 (pure NumPy)",
+            _dot_reacher, {"pos_tolerance": 0.25, "vel_tolerance": 0.1},
+        ),
+        EnvSpec(
+            "dot-reacher-hard", "mintime/DotReacherHard-v0",
+            "point mass to the origin, tolerances 0.1 / 0.05 (pure NumPy)",
+            _dot_reacher, {"pos_tolerance": 0.1, "vel_tolerance": 0.05},
+        ),
+    ]
+}
+
+
+def get_spec(env_id: str) -> EnvSpec:
+    """The spec of `env_id`, or a ValueError listing the valid ids."""
+    if env_id not in ENVS:
+        close = difflib.get_close_matches(str(env_id), ENVS, n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        raise ValueError(
+            f"unknown env {env_id!r}{hint}; valid envs: {', '.join(ENVS)}"
+        )
+    return ENVS[env_id]
+
+
+def get_formulation(name: str) -> type[Formulation]:
+    if name not in FORMULATIONS:
+        raise ValueError(
+            f"unknown formulation {name!r}; valid formulations: {', '.join(FORMULATIONS)}"
+        )
+    return FORMULATIONS[name]
+
+
+def make(
+    env_id: str, formulation: str = "min-time", seed: int | None = None, **options: Any
+) -> Formulation:
+    """Build `env_id` under `formulation` ("min-time", "guiding" or "contact").
+
+    `options` are the env's (e.g. `velocity_tolerance` for reacher) and the formulation's
+    (`time_limit`, `reset_penalty` for min-time; `episode_length` for guiding and contact).
+    `seed` seeds the first `reset()`; `reset(seed=...)` reseeds.
+    """
+    spec = get_spec(env_id)
+    formulation_cls = get_formulation(formulation)
+    env_options = spec.defaults_for(formulation)
+    formulation_options = dict(formulation_cls.options)
+    for key, value in options.items():
+        if key in formulation_options:
+            formulation_options[key] = value
+        elif key in env_options:
+            env_options[key] = value
+        else:
+            accepted = sorted({*env_options, *formulation_options})
+            raise ValueError(
+                f"{env_id} with formulation {formulation!r} takes no option {key!r}; "
+                f"accepted: {', '.join(accepted)}"
+            )
+    env = spec.factory(seed=seed, **env_options)
+    return formulation_cls(env, **formulation_options)
+
+
+def _register_with_gymnasium() -> None:
+    """`gymnasium.make("mintime/ReacherHard-v0", formulation="min-time")` and so on."""
+    for spec in ENVS.values():
+        if spec.gym_id not in gym.registry:
+            gym.register(
+                id=spec.gym_id,
+                entry_point=f"{__name__}:_gym_entry_point",
+                kwargs={"env_id": spec.id},
+                disable_env_checker=False,
+            )
+
+
+def _gym_entry_point(env_id: str, **kwargs: Any) -> Formulation:
+    return make(env_id, **kwargs)

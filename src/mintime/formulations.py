@@ -1,0 +1,245 @@
+"""The paper's three task formulations of a goal-reaching task (Table 1).
+
+Each is a `gymnasium.Wrapper` over a GoalEnv that adds the reward, the termination and the time
+limit. For the learner they keep Gymnasium's meaning exactly: `terminated` means the MDP ended
+(the goal, in the minimum-time formulation); `truncated` means a time limit cut it.
+
+| formulation      | reward                                   | episode                         |
+|------------------|------------------------------------------|---------------------------------|
+| `GuidingReward`  | 1 in the target, else -goal_distance     | fixed length (1000)             |
+| `ContactReward`  | 1 in the target, else 0                  | fixed length (1000)             |
+| `MinimumTime`    | -1 every step                            | until the goal (timeouts reset) |
+
+The statistics of the *task* episode go in `info["task_episode"]` at its end (Gymnasium's and
+SB3's episode recorders own `info["episode"]`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import numpy as np
+
+from mintime.envs.base import GoalEnv
+
+
+def _positive_int(name: str, value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer | float):
+        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    if value != int(value) or value <= 0:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    return int(value)
+
+
+def _non_negative_int(name: str, value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer | float):
+        raise ValueError(f"{name} must be a non-negative integer, got {value!r}")
+    if value != int(value) or value < 0:
+        raise ValueError(f"{name} must be a non-negative integer, got {value!r}")
+    return int(value)
+
+
+class Formulation(gym.Wrapper):
+    """A reward, a termination rule and a time limit over a GoalEnv."""
+
+    #: The name used by `mintime.make(..., formulation=NAME)` and the CLI.
+    name: ClassVar[str]
+    #: The formulation's options and their defaults (listed by `mintime envs`).
+    options: ClassVar[dict[str, Any]]
+
+    def __init__(self, env: GoalEnv) -> None:
+        super().__init__(env)
+
+    def get_state(self) -> dict[str, Any]:
+        """The env's state and this formulation's counters, for an exact checkpoint."""
+        return {"env": self.env.get_state(), "formulation": self._counters()}
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        self.env.set_state(state["env"])
+        self._restore_counters(state["formulation"])
+
+    def _counters(self) -> dict[str, Any]:
+        raise NotImplementedError
+
+    def _restore_counters(self, counters: dict[str, Any]) -> None:
+        raise NotImplementedError
+
+
+@dataclass
+class _MinimumTimeEpisode:
+    """Statistics of one task episode: from a new goal until it is reached."""
+
+    return_: float = 0.0
+    length: int = 0
+    timeouts: int = 0
+    env_steps: int = 0
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "return": self.return_,
+            "length": self.length,
+            "timeouts": self.timeouts,
+            "env_steps": self.env_steps,
+        }
+
+
+class MinimumTime(Formulation):
+    """Reward -1 every step; the episode ends when the goal is reached.
+
+    A sub-episode that runs `time_limit` steps without the goal is truncated
+    (`truncated=True`, `info["timeout"]=True`); the next `reset()` re-randomises the agent and
+    keeps the goal, continuing the same task episode. Each timeout charges `reset_penalty`
+    steps (the real time a reset costs) to the task episode's return and length. The paper's
+    example (Sec. 3): time limit 100, penalty 20, three timeouts, then the goal 25 steps later:
+    return -100-20-100-20-100-20-25 = -385, length 385.
+
+    The time limit is a parameter of the solution, not of the task: the task episode (and
+    so the return being optimised) does not depend on it.
+
+    `reset()` starts a new task episode (new goal) unless the last step was a timeout;
+    `reset(seed=...)` always starts a new one.
+    """
+
+    name = "min-time"
+    options: ClassVar[dict[str, Any]] = {"time_limit": 1000, "reset_penalty": 20}
+
+    def __init__(self, env: GoalEnv, time_limit: int = 1000, reset_penalty: int = 20) -> None:
+        super().__init__(env)
+        self.time_limit = _positive_int("time_limit", time_limit)
+        self.reset_penalty = _non_negative_int("reset_penalty", reset_penalty)
+        self._episode = _MinimumTimeEpisode()
+        self._sub_episode_steps = 0
+        self._timed_out = False
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Any, dict[str, Any]]:
+        if self._timed_out and seed is None:
+            obs, info = self.env.reset(options={**(options or {}), "keep_goal": True})
+        else:
+            obs, info = self.env.reset(seed=seed, options=options)
+            self._episode = _MinimumTimeEpisode()
+        self._sub_episode_steps = 0
+        self._timed_out = False
+        return obs, info
+
+    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
+        obs, _, _, _, info = self.env.step(action)
+        self._sub_episode_steps += 1
+        episode = self._episode
+        episode.return_ -= 1.0
+        episode.length += 1
+        episode.env_steps += 1
+        terminated = bool(info["goal_reached"])
+        truncated = not terminated and self._sub_episode_steps >= self.time_limit
+        if terminated:
+            info["task_episode"] = episode.summary()
+        elif truncated:
+            episode.timeouts += 1
+            episode.return_ -= self.reset_penalty
+            episode.length += self.reset_penalty
+            self._timed_out = True
+        info["timeout"] = truncated
+        return obs, -1.0, terminated, truncated, info
+
+    def _counters(self) -> dict[str, Any]:
+        return {
+            "episode": asdict(self._episode),
+            "sub_episode_steps": self._sub_episode_steps,
+            "timed_out": self._timed_out,
+        }
+
+    def _restore_counters(self, counters: dict[str, Any]) -> None:
+        self._episode = _MinimumTimeEpisode(**counters["episode"])
+        self._sub_episode_steps = counters["sub_episode_steps"]
+        self._timed_out = counters["timed_out"]
+
+
+class _FixedLength(Formulation):
+    """Episodes of exactly `episode_length` steps that never terminate (Table 1).
+
+    At the end, `info["task_episode"]` holds the return, the length, `steps_to_goal` (the
+    number of steps taken when the goal test first held, or None) and `steps_on_goal` (the
+    number of steps at which it held).
+    """
+
+    options: ClassVar[dict[str, Any]] = {"episode_length": 1000}
+
+    def __init__(self, env: GoalEnv, episode_length: int = 1000) -> None:
+        super().__init__(env)
+        self.episode_length = _positive_int("episode_length", episode_length)
+        self._reset_counters()
+
+    def reward(self, info: dict[str, Any]) -> float:
+        raise NotImplementedError
+
+    def _reset_counters(self) -> None:
+        self._steps = 0
+        self._return = 0.0
+        self._steps_to_goal: int | None = None
+        self._steps_on_goal = 0
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Any, dict[str, Any]]:
+        self._reset_counters()
+        return self.env.reset(seed=seed, options=options)
+
+    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
+        obs, _, _, _, info = self.env.step(action)
+        self._steps += 1
+        reward = self.reward(info)
+        self._return += reward
+        if info["goal_reached"]:
+            self._steps_on_goal += 1
+            if self._steps_to_goal is None:
+                self._steps_to_goal = self._steps
+        truncated = self._steps >= self.episode_length
+        if truncated:
+            info["task_episode"] = {
+                "return": self._return,
+                "length": self._steps,
+                "steps_to_goal": self._steps_to_goal,
+                "steps_on_goal": self._steps_on_goal,
+            }
+        return obs, reward, False, truncated, info
+
+    def _counters(self) -> dict[str, Any]:
+        return {
+            "steps": self._steps,
+            "return": self._return,
+            "steps_to_goal": self._steps_to_goal,
+            "steps_on_goal": self._steps_on_goal,
+        }
+
+    def _restore_counters(self, counters: dict[str, Any]) -> None:
+        self._steps = counters["steps"]
+        self._return = counters["return"]
+        self._steps_to_goal = counters["steps_to_goal"]
+        self._steps_on_goal = counters["steps_on_goal"]
+
+
+class GuidingReward(_FixedLength):
+    """Reward 1 when the goal test holds, else minus the distance to the goal (Table 1)."""
+
+    name = "guiding"
+
+    def reward(self, info: dict[str, Any]) -> float:
+        return 1.0 if info["goal_reached"] else -float(info["goal_distance"])
+
+
+class ContactReward(_FixedLength):
+    """Reward 1 when the goal test holds, else 0 (Table 1; dm_control's own reward)."""
+
+    name = "contact"
+
+    def reward(self, info: dict[str, Any]) -> float:
+        return 1.0 if info["goal_reached"] else 0.0
+
+
+#: Formulations by their name in `mintime.make` and the CLI.
+FORMULATIONS: dict[str, type[Formulation]] = {
+    cls.name: cls for cls in (MinimumTime, GuidingReward, ContactReward)
+}
