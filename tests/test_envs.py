@@ -220,21 +220,25 @@ def test_state_round_trip_continues_exactly(env_id, formulation):
 def test_dot_reacher_dynamics():
     env = mintime.make("dot-reacher-easy", formulation="guiding", seed=0).unwrapped
     obs, _ = env.reset()
-    assert np.all(obs[2:] == 0) and np.linalg.norm(obs[:2]) > 0.25
+    assert np.all(obs[2:] == 0) and np.all(np.abs(obs[:2]) <= 1)
     obs2, *_ = env.step(np.zeros(2))
     np.testing.assert_array_equal(obs, obs2)  # at rest with no acceleration
+    env._pos = np.array([0.5, -0.5])
     obs3, *_ = env.step(np.array([1.0, -1.0]))
     np.testing.assert_allclose(obs3[2:], [0.2, -0.2], rtol=1e-6)  # v += dt * a
-    np.testing.assert_allclose(obs3[:2], obs[:2] + np.array([0.04, -0.04]), rtol=1e-5)
-    for _ in range(100):  # drive into the right wall: stopped there
-        obs4, *_ = env.step(np.array([1.0, 0.0]))
-    assert obs4[0] == 1.0 and obs4[2] == 0.0
+    np.testing.assert_allclose(obs3[:2], [0.52, -0.52], rtol=1e-6)  # p += v dt + a dt^2 / 2
+    obs4, *_ = env.step(np.array([2.0, 0.0]))  # actions are clipped to [-1, 1]
+    np.testing.assert_allclose(obs4[2:], [0.4, -0.2], rtol=1e-6)
+    env._pos, env._vel = np.array([0.95, 0.0]), np.array([1.0, 0.0])
+    obs5, *_ = env.step(np.zeros(2))  # hits the right wall: stopped, bounced at 0.1 x speed
+    assert obs5[0] == 1.0
+    np.testing.assert_allclose(obs5[2], -0.1, rtol=1e-6)
 
 
-def test_dot_reacher_goal_needs_position_and_speed():
+def test_dot_reacher_goal_needs_position_and_speed_per_axis():
     env = mintime.make("dot-reacher-hard").unwrapped
     env.reset(seed=0)
-    env._pos, env._vel = np.array([0.05, 0.0]), np.array([0.0, 0.04])
+    env._pos, env._vel = np.array([0.1, -0.1]), np.array([0.05, -0.05])  # the box's corner
     assert env.goal_reached()
     env._vel = np.array([0.0, 0.06])
     assert not env.goal_reached()

@@ -7,8 +7,11 @@ corrupt file) ends in one line on stderr and exit status 2. Bugs raise.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+import time
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 import mintime
 from mintime.errors import UserError
@@ -38,6 +41,73 @@ def _envs_command(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train_arguments(parser: argparse.ArgumentParser) -> None:
+    from mintime.config import add_config_flags
+
+    parser.add_argument("--config", metavar="FILE.yaml",
+                        help="start from this config (a run's config.yaml repeats the run)")
+    parser.add_argument("--run-dir", metavar="DIR",
+                        help="where the run writes (default: runs/ENV-FORMULATION-sSEED-TIME)")
+    parser.add_argument("--resume", metavar="RUN_DIR",
+                        help="continue this run from its newest valid checkpoint")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_config_flags(parser)
+
+
+def _train_command(args: argparse.Namespace) -> int:
+    from mintime.config import TrainConfig, flag_values, load_config
+    from mintime.loop import TrainingDiverged, resume, train
+
+    flags = flag_values(args)
+    try:
+        if args.resume:
+            extra = sorted(set(flags) - {"steps"})
+            if args.config or args.run_dir or extra:
+                changed = ", ".join(["--config"] * bool(args.config)
+                                    + ["--run-dir"] * bool(args.run_dir)
+                                    + ["--" + e.replace("_", "-") for e in extra])
+                raise UserError(f"--resume continues a run as configured; only --steps may "
+                                f"change (got {changed})")
+            steps = TrainConfig.from_dict({"steps": flags["steps"]}, "--steps").steps \
+                if "steps" in flags else None
+            status = resume(args.resume, steps=steps, quiet=args.quiet)
+            run_dir = Path(args.resume)
+        else:
+            base = load_config(args.config).to_dict() if args.config else {}
+            config = TrainConfig.from_dict({**base, **flags}, source="flags")
+            mintime.make(config.env, formulation=config.formulation,
+                         **config.env_options())  # validate the task before creating the run
+            run_dir = Path(args.run_dir or _default_run_dir(config))
+            status = train(config, run_dir, quiet=args.quiet)
+    except TrainingDiverged as error:
+        print(f"mintime train: {error}", file=sys.stderr)
+        return 1
+    if status == 0 and (run_dir / "summary.json").is_file():
+        _print_summary(run_dir)
+    return status
+
+
+def _default_run_dir(config) -> str:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    return f"runs/{config.env}-{config.formulation}-s{config.seed}-{stamp}"
+
+
+def _print_summary(run_dir: Path) -> None:
+    summary = json.loads((run_dir / "summary.json").read_text())
+
+    def show(value):
+        if value is None:
+            return "-"
+        return f"{value:,.2f}" if isinstance(value, float) else f"{value:,}"
+
+    print(f"\n{summary['env']} ({summary['formulation']}), seed {summary['seed']}")
+    for key in ("step", "env_steps", "episodes", "updates", "wall_time", "steps_per_second",
+                "final_return_mean", "success_rate"):
+        print(f"  {key:<18} {show(summary[key])}")
+    print(f"results: {run_dir}/ (summary.json, episodes.csv, metrics.csv, "
+          f"learning_curve.png, snapshots/, checkpoints/, tb/)")
+
+
 Command = tuple[str, Callable[[argparse.ArgumentParser], None], Callable[..., int]]
 
 
@@ -47,8 +117,11 @@ def _no_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _commands() -> list[Command]:
     """(name and help, argument builder, handler) of each sub-command."""
-    commands: list[Command] = [("envs: list environments, formulations and options",
-                                _no_arguments, _envs_command)]
+    commands: list[Command] = [
+        ("envs: list environments, formulations and options", _no_arguments, _envs_command),
+        ("train: train SAC on a task (one formulation, one seed)", _train_arguments,
+         _train_command),
+    ]
     return commands
 
 

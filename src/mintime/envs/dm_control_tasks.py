@@ -9,6 +9,14 @@ a goal-keeping reset, and an exact state capture for checkpoints.
 
 from __future__ import annotations
 
+import os
+import sys
+
+# Headless rendering by default on Linux without a display (EGL; Mesa renders on the CPU).
+# Set before dm_control is imported, which reads it once.
+if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
+    os.environ.setdefault("MUJOCO_GL", "egl")
+
 from collections.abc import Callable
 from typing import Any, ClassVar
 

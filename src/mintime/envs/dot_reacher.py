@@ -1,9 +1,11 @@
 """Dot-reacher: a point mass moved by acceleration to the origin, in pure NumPy.
 
-A point starts at rest at a random position in [-1, 1]^2 (outside the goal region); the action
-is its acceleration in [-1, 1]^2; the state advances by semi-implicit Euler with dt = 0.2. The
-walls of the square stop the point (position clipped, that axis's velocity zeroed). The goal is
-the origin with a position and a speed tolerance (easy 0.25 / 0.1, hard 0.1 / 0.05).
+A point starts at rest at a uniformly random position in [-1, 1]^2; the action is its
+acceleration in [-1, 1]^2, held for dt = 0.2 (exact constant-acceleration integration:
+p += v dt + a dt^2 / 2, v += a dt). A wall of the square stops the point and bounces it back at a
+tenth of its speed. The goal is the origin with a per-axis position and velocity tolerance
+(|x|, |y| <= pos_tolerance and |vx|, |vy| <= vel_tolerance): easy 0.25 / 0.1, hard 0.1 / 0.05,
+the DotReacher of the paper's simulation code.
 
 Thousands of times cheaper than MuJoCo: the task for fast learning tests and demos.
 """
@@ -18,6 +20,8 @@ import numpy as np
 from mintime.envs.base import GoalEnv, check_action
 
 DT = 0.2
+#: Share of its speed the point keeps, reversed, when it hits a wall.
+WALL_BOUNCE = 0.1
 
 
 class DotReacherEnv(GoalEnv):
@@ -48,20 +52,17 @@ class DotReacherEnv(GoalEnv):
         self._seed = None
         super().reset(seed=seed)
         # The goal is always the origin, so keeping it needs nothing: re-draw the start.
-        while True:
-            self._pos = self.np_random.uniform(-1.0, 1.0, size=2)
-            if np.linalg.norm(self._pos) > self.pos_tolerance:
-                break
+        self._pos = self.np_random.uniform(-1.0, 1.0, size=2)
         self._vel = np.zeros(2)
         return self._observation(), self._info()
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         a = np.clip(check_action(action, (2,)), -1.0, 1.0)
-        self._vel = self._vel + DT * a
-        pos = self._pos + DT * self._vel
-        outside = np.abs(pos) > 1.0
-        self._pos = np.clip(pos, -1.0, 1.0)
-        self._vel[outside] = 0.0
+        pos = self._pos + self._vel * DT + 0.5 * a * DT**2
+        vel = self._vel + a * DT
+        hit_wall = np.abs(pos) > 1.0
+        vel[hit_wall] = -WALL_BOUNCE * self._vel[hit_wall]
+        self._pos, self._vel = np.clip(pos, -1.0, 1.0), vel
         info = self._info()
         return self._observation(), float(info["goal_reached"]), False, False, info
 
@@ -70,8 +71,8 @@ class DotReacherEnv(GoalEnv):
 
     def goal_reached(self) -> bool:
         return bool(
-            np.linalg.norm(self._pos) <= self.pos_tolerance
-            and np.linalg.norm(self._vel) <= self.vel_tolerance
+            np.all(np.abs(self._pos) <= self.pos_tolerance)
+            and np.all(np.abs(self._vel) <= self.vel_tolerance)
         )
 
     def _observation(self) -> np.ndarray:

@@ -1,0 +1,248 @@
+"""The training configuration: one typed dataclass, its YAML file and its CLI flags.
+
+`TrainConfig` extends the agent's hyper-parameters (`SACConfig`, Appendix A.1) with the task and
+the run's schedule. Every field is a flag of `mintime train` (`--field-name`), generated from the
+dataclass, and a key of `config.yaml`, which round-trips: `mintime train --config
+runs/NAME/config.yaml --run-dir other` repeats a run. Precedence: defaults < `--config` file <
+flags.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from mintime.agents.sac import SACConfig
+from mintime.errors import UserError
+
+# Config fields that only apply to some formulations; the others ignore them.
+FORMULATION_FIELDS = {
+    "min-time": ("time_limit", "reset_penalty"),
+    "guiding": ("episode_length",),
+    "contact": ("episode_length",),
+}
+
+
+@dataclass
+class TrainConfig(SACConfig):
+    """Everything that determines a training run (with the seed, its every number)."""
+
+    env: str = "reacher-easy"
+    formulation: str = "min-time"
+    time_limit: int = 1000
+    reset_penalty: int = 20
+    episode_length: int = 1000
+    #: Env options (`--env-kwargs velocity_tolerance:None target_size:0.05`).
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    seed: int = 0
+    #: Budget in `step`: env steps plus the reset penalty charged at each timeout.
+    steps: int = 100_000
+    # Appendix A.1: warm-up 1000 env steps, batch 256, replay buffer 100K, one update every
+    # 2 env steps.
+    warmup: int = 1000
+    batch_size: int = 256
+    buffer_size: int = 100_000
+    update_every: int = 2
+    save_every: int = 10_000
+    checkpoint_every: int = 10_000
+    log_every: int = 1000
+    device: str = "auto"
+    #: torch intra-op threads; None keeps torch's default (the machine's cores).
+    threads: int | None = None
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        for name in ("steps", "batch_size", "buffer_size", "update_every", "save_every",
+                     "checkpoint_every", "log_every"):
+            if getattr(self, name) <= 0:
+                raise UserError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.warmup < 0:
+            raise UserError(f"warmup must be non-negative, got {self.warmup}")
+        if self.device not in ("auto", "cpu", "cuda") and not self.device.startswith("cuda:"):
+            raise UserError(f"device must be cpu, cuda or auto, got {self.device!r}")
+        if self.threads is not None and self.threads <= 0:
+            raise UserError(f"threads must be positive, got {self.threads}")
+
+    def env_options(self) -> dict[str, Any]:
+        """The options `mintime.make` takes for this run's formulation and env."""
+        own = FORMULATION_FIELDS.get(self.formulation, ())
+        return {**{name: getattr(self, name) for name in own}, **self.env_kwargs}
+
+    def sac_config(self) -> SACConfig:
+        return SACConfig(**{f.name: getattr(self, f.name) for f in fields(SACConfig)})
+
+    # -- files -----------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        out = {}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            out[f.name] = list(value) if isinstance(value, tuple) else value
+        out["env_kwargs"] = {k: list(v) if isinstance(v, tuple) else v
+                             for k, v in self.env_kwargs.items()}
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], source: str = "config") -> TrainConfig:
+        if not isinstance(data, dict):
+            raise UserError(f"{source}: expected a mapping of config fields")
+        hints = typing.get_type_hints(cls)
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise UserError(f"{source}: unknown config field(s) {', '.join(unknown)}")
+        values = {name: _coerce(name, hints[name], value, source) for name, value in data.items()}
+        return cls(**values)
+
+    def replace(self, **changes: Any) -> TrainConfig:
+        return dataclasses.replace(self, **changes)
+
+
+def load_config(path: str | Path) -> TrainConfig:
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"config file not found: {path}")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as error:
+        raise UserError(f"{path}: not valid YAML ({error.__class__.__name__})") from None
+    return TrainConfig.from_dict(data or {}, source=str(path))
+
+
+def dump_config(config: TrainConfig) -> str:
+    return yaml.safe_dump(config.to_dict(), sort_keys=False)
+
+
+# -- values -------------------------------------------------------------------------------
+def parse_value(text: str) -> Any:
+    """A flag or `--env-kwargs` value: None/null, a number, a list (`0.5,1.2`), or a string."""
+    if text.strip().lower() in ("none", "null", "~"):
+        return None
+    if "," in text:
+        return [parse_value(part) for part in text.split(",")]
+    for number in (int, float):  # YAML 1.1 reads "3e-4" as a string; Python does not
+        try:
+            return number(text)
+        except ValueError:
+            pass
+    try:
+        value = yaml.safe_load(text)
+    except yaml.YAMLError:
+        return text
+    return value if isinstance(value, int | float | bool | list) else text
+
+
+def parse_env_kwargs(items: list[str]) -> dict[str, Any]:
+    out = {}
+    for item in items:
+        key, sep, value = item.partition(":")
+        if not sep or not key:
+            raise UserError(f"--env-kwargs expects key:value, got {item!r}")
+        out[key] = parse_value(value)
+    return out
+
+
+def _coerce(name: str, hint: Any, value: Any, source: str) -> Any:
+    """Check (and gently convert) one config value against its type hint."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        (hint,) = [a for a in args if a is not type(None)]
+        return _coerce(name, hint, value, source)
+    bad = UserError(f"{source}: {name} must be {_describe(hint)}, got {value!r}")
+    if hint in (int, float) and isinstance(value, str):
+        value = parse_value(value)  # YAML 1.1 leaves "3e-4" a string
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise bad
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int | float) or value != int(value):
+            raise bad
+        return int(value)
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise bad
+        return float(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise bad
+        return value
+    if origin is tuple:
+        items = value if isinstance(value, list | tuple) else [value]
+        item_hint = args[0]
+        if args[-1] is not Ellipsis and len(items) != len(args):
+            raise bad
+        return tuple(_coerce(name, item_hint, v, source) for v in items)
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise bad
+        return dict(value)
+    raise TypeError(f"config field {name} has unsupported type {hint}")
+
+
+def _describe(hint: Any) -> str:
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is tuple:
+        return f"a comma-separated list of {_describe(args[0])}s"
+    return {int: "an integer", float: "a number", str: "a string", bool: "true or false",
+            dict: "a mapping"}.get(hint, str(hint))
+
+
+# -- flags --------------------------------------------------------------------------------
+def add_config_flags(parser: argparse.ArgumentParser) -> None:
+    """One flag per TrainConfig field; unset flags stay out of the namespace (SUPPRESS)."""
+    hints = typing.get_type_hints(TrainConfig)
+    group = parser.add_argument_group("configuration (every field of config.yaml)")
+    defaults = TrainConfig()
+    for f in fields(TrainConfig):
+        flag = "--" + f.name.replace("_", "-")
+        default = getattr(defaults, f.name)
+        help_text = f"default: {_show(default)}"
+        if f.name == "env_kwargs":
+            group.add_argument(flag, nargs="*", default=argparse.SUPPRESS, metavar="KEY:VALUE",
+                               help="env options, e.g. velocity_tolerance:None")
+        elif hints[f.name] is bool:
+            group.add_argument(flag, action=argparse.BooleanOptionalAction,
+                               default=argparse.SUPPRESS, help=help_text)
+        else:
+            group.add_argument(flag, dest=f.name, default=argparse.SUPPRESS, metavar="VALUE",
+                               help=help_text)
+    group.add_argument("--lr", default=argparse.SUPPRESS, metavar="VALUE",
+                       help="sets --actor-lr, --critic-lr and --alpha-lr together")
+
+
+def flag_values(args: argparse.Namespace) -> dict[str, Any]:
+    """The config fields given as flags, parsed to values (not yet type-checked)."""
+    names = {f.name for f in fields(TrainConfig)}
+    given = {k: v for k, v in vars(args).items() if k in names}
+    out: dict[str, Any] = {}
+    for name, raw in given.items():
+        if name == "env_kwargs":
+            out[name] = parse_env_kwargs(raw)
+        elif isinstance(raw, str):
+            out[name] = parse_value(raw)
+        else:
+            out[name] = raw
+    if "lr" in vars(args):
+        lr = parse_value(args.lr)
+        for name in ("actor_lr", "critic_lr", "alpha_lr"):
+            out.setdefault(name, lr)
+    # A flag's value is text: a string field takes it as written.
+    for name in ("env", "formulation", "device"):
+        if name in given:
+            out[name] = given[name]
+    return out
+
+
+def _show(value: Any) -> str:
+    if isinstance(value, tuple):
+        return ",".join(str(v) for v in value)
+    return str(value)
