@@ -56,7 +56,7 @@ def _train_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _train_command(args: argparse.Namespace) -> int:
     from mintime.config import TrainConfig, flag_values, load_config
-    from mintime.loop import TrainingDiverged, resume, train
+    from mintime.loop import TrainingDiverged, check_task, resume, train
 
     flags = flag_values(args)
     try:
@@ -75,8 +75,7 @@ def _train_command(args: argparse.Namespace) -> int:
         else:
             base = load_config(args.config).to_dict() if args.config else {}
             config = TrainConfig.from_dict({**base, **flags}, source="flags")
-            mintime.make(config.env, formulation=config.formulation,
-                         **config.env_options())  # validate the task before creating the run
+            check_task(config)  # before the run directory is created
             run_dir = Path(args.run_dir or _default_run_dir(config))
             status = train(config, run_dir, quiet=args.quiet)
     except TrainingDiverged as error:

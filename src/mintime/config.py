@@ -36,7 +36,9 @@ class TrainConfig(SACConfig):
 
     env: str = "reacher-easy"
     formulation: str = "min-time"
-    time_limit: int = 1000
+    #: Steps per sub-episode, or "auto": run the initial-policy target-hit diagnostic first
+    #: (Sec. 5) and use the time limit it recommends (`mintime hits`).
+    time_limit: int | str = 1000
     reset_penalty: int = 20
     episode_length: int = 1000
     #: Env options (`--env-kwargs velocity_tolerance:None target_size:0.05`).
@@ -54,6 +56,13 @@ class TrainConfig(SACConfig):
     checkpoint_every: int = 10_000
     log_every: int = 1000
     device: str = "auto"
+    # The diagnostic behind --time-limit auto (fewer seeds than `mintime hits`' 30).
+    hits_seeds: int = 5
+    hits_steps: int = 20_000
+    hits_time_limits: tuple[int, ...] = (1, 2, 5, 10, 25, 50, 100, 500, 1000, 5000)
+    hits_threshold: float = 10.0
+    #: Filled in by --time-limit auto: the diagnostic's recommendation (see hits/ in the run).
+    auto_time_limit: dict[str, Any] | None = None
     #: torch intra-op threads; None keeps torch's default (the machine's cores).
     threads: int | None = None
 
@@ -63,6 +72,11 @@ class TrainConfig(SACConfig):
                      "checkpoint_every", "log_every"):
             if getattr(self, name) <= 0:
                 raise UserError(f"{name} must be positive, got {getattr(self, name)}")
+        if isinstance(self.time_limit, str) and self.time_limit != "auto":
+            raise UserError(f"time_limit must be a positive integer or auto, got "
+                            f"{self.time_limit!r}")
+        if self.hits_seeds <= 0 or self.hits_steps <= 0:
+            raise UserError("hits_seeds and hits_steps must be positive")
         if self.warmup < 0:
             raise UserError(f"warmup must be non-negative, got {self.warmup}")
         if self.device not in ("auto", "cpu", "cuda") and not self.device.startswith("cuda:"):
@@ -154,8 +168,13 @@ def _coerce(name: str, hint: Any, value: Any, source: str) -> Any:
     if origin in (typing.Union, types.UnionType):
         if value is None and type(None) in args:
             return None
-        (hint,) = [a for a in args if a is not type(None)]
-        return _coerce(name, hint, value, source)
+        options = [a for a in args if a is not type(None)]
+        for option in options[:-1]:  # e.g. int | str: the first type that fits
+            try:
+                return _coerce(name, option, value, source)
+            except UserError:
+                pass
+        return _coerce(name, options[-1], value, source)
     bad = UserError(f"{source}: {name} must be {_describe(hint)}, got {value!r}")
     if hint in (int, float) and isinstance(value, str):
         value = parse_value(value)  # YAML 1.1 leaves "3e-4" a string

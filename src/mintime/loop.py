@@ -335,9 +335,47 @@ class Trainer:
             signal.signal(sig, handler)
 
 
+def check_task(config: TrainConfig) -> None:
+    """Raise ValueError now if the run's task cannot be built (before any file is written)."""
+    options = config.env_options()
+    if options.get("time_limit") == "auto":
+        options["time_limit"] = 1
+    mintime.make(config.env, formulation=config.formulation, **options).close()
+
+
+def choose_time_limit(config: TrainConfig, run: RunDir) -> TrainConfig:
+    """--time-limit auto: the initial-policy target-hit diagnostic picks the time limit.
+
+    The diagnostic (Sec. 5) goes to `hits/` in the run directory; the chosen time limit and
+    the recommendation go into the config, so `config.yaml` repeats the run without it.
+    """
+    if config.formulation != "min-time" or config.time_limit != "auto":
+        return config
+    from mintime import hits
+
+    seeds = list(range(config.seed, config.seed + config.hits_seeds))
+    result = hits.count_hits(config.env, config.hits_time_limits, seeds,
+                             steps=config.hits_steps, reset_penalty=config.reset_penalty,
+                             policy="squashed", env_kwargs=config.env_kwargs)
+    recommendation = hits.recommend(result, threshold=config.hits_threshold)
+    hits.write_outputs(result, recommendation, run.path / "hits")
+    print(f"--time-limit auto: {recommendation.message}", file=sys.stderr)
+    config = config.replace(time_limit=recommendation.time_limit, auto_time_limit={
+        "time_limit": recommendation.time_limit,
+        "mean_hits": recommendation.mean_hits,
+        "threshold": recommendation.threshold,
+        "meets_threshold": recommendation.meets_threshold,
+        "seeds": seeds, "steps": config.hits_steps, "policy": "squashed",
+        "details": "hits/hits.csv",
+    })
+    run.write_config(config)
+    return config
+
+
 def train(config: TrainConfig, run_dir: str | Path, quiet: bool = False) -> int:
     """Start a new run in `run_dir` (refused if it exists)."""
     run = RunDir.create(run_dir, config)
+    config = choose_time_limit(config, run)
     return Trainer(config, run, quiet).train()
 
 
@@ -349,6 +387,7 @@ def resume(run_dir: str | Path, steps: int | None = None, quiet: bool = False) -
         config = config.replace(steps=steps)
         run.write_config(config)
     state = run.load_checkpoint()
+    config = choose_time_limit(config, run)  # a run stopped during its diagnostic
     if state is None:
         print(f"warning: {run.path} has no checkpoint; starting it again from step 0",
               file=sys.stderr)
