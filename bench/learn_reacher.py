@@ -86,13 +86,20 @@ def main() -> None:
     parser.add_argument("--time-limit", type=int, default=1000)
     parser.add_argument("--reset-penalty", type=int, default=20)
     parser.add_argument("--out", default="bench/results/learn_reacher")
+    parser.add_argument("--settings", default=",".join(SETTINGS),
+                        help="which of: " + ", ".join(SETTINGS))
+    parser.add_argument("--report", action="store_true",
+                        help="only report the runs in --out as they stand (finished or not)")
     args = parser.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     seeds = [int(s) for s in args.seeds.split(",")]
-    jobs = [(name, seed) for name in SETTINGS for seed in seeds]
-    with ThreadPoolExecutor(args.parallel) as pool:
-        dirs = list(pool.map(lambda job: run(out, job[0], job[1], args), jobs))
+    jobs = [(name, seed) for name in args.settings.split(",") for seed in seeds]
+    if args.report:
+        dirs = [out / f"{name}-s{seed}" for name, seed in jobs]
+    else:
+        with ThreadPoolExecutor(args.parallel) as pool:
+            dirs = list(pool.map(lambda job: run(out, job[0], job[1], args), jobs))
 
     print(f"reacher-easy min-time, time limit {args.time_limit}, reset penalty "
           f"{args.reset_penalty}, {args.steps:,} steps per run")
@@ -105,16 +112,22 @@ def main() -> None:
             baselines[name] = initial_policy_steps_per_episode(
                 tolerance, args.steps, args.time_limit, args.reset_penalty, seed=1234)
         summary_file = run_dir / "summary.json"
-        if not summary_file.is_file():
-            print(f"{run_dir.name:<24} did not finish; see {out}/{run_dir.name}.log")
+        if not (run_dir / "episodes.csv").is_file():
+            print(f"{run_dir.name:<24} not started")
             continue
-        summary = json.loads(summary_file.read_text())
         lengths = episode_lengths(run_dir)
+        if summary_file.is_file():
+            summary = json.loads(summary_file.read_text())
+            status = f"{summary['wall_time'] / 60:>7.1f}"
+        else:  # still running (or stopped): report it as it stands
+            metrics = (run_dir / "metrics.csv").read_text().strip().splitlines()
+            at = metrics[-1].split(",")[0] if len(metrics) > 1 else "0"
+            status = f"  unfinished, at step {int(at):,}"
         base, base_episodes = baselines[name]
         overall = f"{lengths.mean():,.0f}" if len(lengths) else "-"
         last = f"{lengths[-20:].mean():,.0f}" if len(lengths) else "-"
         print(f"{run_dir.name:<24} {len(lengths):>8} {overall:>19} {last:>8} "
-              f"{base:>10,.0f} ({base_episodes})" f" {summary['wall_time'] / 60:>7.1f}")
+              f"{base:>10,.0f} ({base_episodes}) {status}")
     print("steps per episode: task-episode length in `step`s (env steps + 20 per timeout); "
           "lower is better.\ninitial policy: tanh(N(0, I)) actions on the same task for the "
           "same budget (episodes completed in brackets).")
