@@ -116,10 +116,14 @@ def _no_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _commands() -> list[Command]:
     """(name and help, argument builder, handler) of each sub-command."""
+    from mintime import hits
+
     commands: list[Command] = [
         ("envs: list environments, formulations and options", _no_arguments, _envs_command),
         ("train: train SAC on a task (one formulation, one seed)", _train_arguments,
          _train_command),
+        ("hits: initial-policy target hits per time limit, and the time limit to use "
+         "(Sec. 5)", hits.add_arguments, hits.command),
     ]
     return commands
 
