@@ -318,3 +318,32 @@ def test_sac_learns_minimum_time_dot_reacher(tmp_path):
     learned = [float(r["return"]) for r in read_rows(run / "episodes.csv")][-20:]
     assert np.mean(learned) > 0.25 * np.mean(initial), (np.mean(learned), np.mean(initial))
     assert np.mean(learned) > -60
+
+
+def test_time_limit_auto_runs_the_hit_diagnostic_and_records_it(tmp_path, capsys):
+    from mintime import hits
+
+    run = tmp_path / "auto"
+    assert train(*FAST, "--time-limit", "auto", "--hits-seeds", "2", "--hits-steps", "3000",
+                 "--hits-time-limits", "2,20,200", "--steps", "300", "--run-dir", str(run)) == 0
+    assert "--time-limit auto:" in capsys.readouterr().err
+    config = load_config(run / "config.yaml")
+    rows = read_rows(run / "hits" / "hits.csv")
+    assert len(rows) == 3 * 2 and (run / "hits" / "hits.png").is_file()
+    # The recorded choice is the diagnostic's: the time limit with the most mean hits.
+    expected = hits.count_hits("dot-reacher-easy", [2, 20, 200], [0, 1], steps=3000,
+                               reset_penalty=20, env_kwargs=config.env_kwargs)
+    assert config.time_limit == hits.recommend(expected).time_limit
+    assert config.auto_time_limit["time_limit"] == config.time_limit
+    assert config.auto_time_limit["seeds"] == [0, 1]
+    # config.yaml repeats the run with the chosen time limit, without the diagnostic.
+    assert train("--config", str(run / "config.yaml"), "--quiet",
+                 "--run-dir", str(tmp_path / "again")) == 0
+    assert not (tmp_path / "again" / "hits").exists()
+    assert (without_wall_time(read_rows(run / "episodes.csv"))
+            == without_wall_time(read_rows(tmp_path / "again" / "episodes.csv")))
+
+
+def test_time_limit_must_be_positive_or_auto(tmp_path, capsys):
+    assert train(*FAST, "--time-limit", "soon", "--run-dir", str(tmp_path / "r")) == 2
+    assert "time_limit" in capsys.readouterr().err
