@@ -123,26 +123,26 @@ class Trainer:
         torch.set_rng_state(state["torch_rng"])
 
     def _open_logs(self, offsets: dict[str, int] | None) -> None:
-        offsets = offsets or {}
-        resuming = bool(offsets) or self._resuming
-        self.episodes_log = self.run.csv("episodes.csv", EPISODE_COLUMNS,
-                                         offsets.get("episodes", 0) if resuming else None)
-        self.metrics_log = self.run.csv("metrics.csv", METRIC_COLUMNS,
-                                        offsets.get("metrics", 0) if resuming else None)
+        """New logs (`offsets` None), or existing ones cut back to `offsets` bytes (a resume;
+        missing entries cut back to the header)."""
+        def cut(name: str) -> int | None:
+            return None if offsets is None else offsets.get(name, 0)
+
+        self.episodes_log = self.run.csv("episodes.csv", EPISODE_COLUMNS, cut("episodes"))
+        self.metrics_log = self.run.csv("metrics.csv", METRIC_COLUMNS, cut("metrics"))
         from torch.utils.tensorboard import SummaryWriter
 
-        self.tensorboard = SummaryWriter(str(self.run.path / "tb"),
-                                         purge_step=self.counters.step if resuming else None)
+        self.tensorboard = SummaryWriter(
+            str(self.run.path / "tb"), purge_step=None if offsets is None else self.counters.step)
 
     # -- the loop ---------------------------------------------------------------------------
     def train(self, resume_state: dict[str, Any] | None = None, resuming: bool = False) -> int:
         """Run to the step budget (or a stop signal). Returns the process exit status."""
-        self._resuming = resuming
         if resume_state is not None:
             self._restore(resume_state)
             self._open_logs(resume_state["logs"])
-        else:
-            self._open_logs(None)
+        else:  # a new run, or one resumed before its first checkpoint: from step 0
+            self._open_logs({} if resuming else None)
             self.obs, _ = self.env.reset()
         config, c = self.config, self.counters
         every = {"checkpoint": config.checkpoint_every, "save": config.save_every,
