@@ -11,7 +11,7 @@ import pytest
 import torch
 from torch.distributions import Normal, TanhTransform
 
-from mintime.agents.sac import SAC, SACConfig, actor_forward, squashed_sample, twin_q_forward
+from mintime.agents.sac import SAC, SACConfig, mlp_forward, squashed_sample, twin_q_forward
 from mintime.replay import Batch
 
 OBS, ACT = 6, 2
@@ -162,31 +162,94 @@ def test_polyak_target_update() -> None:
     assert not any(p.requires_grad for p in agent.target_critic.parameters())
 
 
-def test_actor_loss_leaves_critics_alone() -> None:
-    agent = SAC(OBS, ACT, SMALL, seed=6)
-    batch = make_batch()
-    # 1) Directly: backward of the actor loss writes actor grads and no critic grads.
-    agent.critic.zero_grad(set_to_none=True)
-    agent.actor.zero_grad(set_to_none=True)
-    mean, log_std = agent.actor(batch.obs)
-    eps = torch.randn(32, ACT, generator=torch.Generator().manual_seed(0))
-    a_pi, logp = squashed_sample(mean, log_std, eps)
-    agent._actor_loss(batch.obs, a_pi, logp, torch.tensor(0.1)).backward()
-    assert all(p.grad is None for p in agent.critic.parameters())
-    # (Only the zero-initialised head gets a gradient at init: the layers below see a zero W.)
-    assert agent.actor.weights[-1].grad.abs().sum() > 0
-    assert agent.actor.biases[-1].grad.abs().sum() > 0
+def ref_critic_loss(agent: SAC, batch: Batch, alpha: torch.Tensor, eps_next: torch.Tensor):
+    """The textbook SAC critic loss, with autograd (the reference for the hand-written one)."""
+    with torch.no_grad():
+        mean, log_std = agent.actor(batch.next_obs)
+        next_a, next_logp = squashed_sample(mean, log_std, eps_next)
+        q_next = agent.target_critic(batch.next_obs, next_a).amin(0)
+        y = batch.reward + 0.99 * (1 - batch.terminated) * (q_next - alpha * next_logp)
+    q = agent.critic(batch.obs, batch.action)
+    return 0.5 * ((q - y) ** 2).mean(-1).sum()
 
-    # 2) Through update(): the critic .grad left behind is the critic loss's gradient alone.
+
+def ref_actor_loss(actor, critic, obs: torch.Tensor, alpha: torch.Tensor, eps: torch.Tensor):
+    mean, log_std = actor(obs)
+    a, logp = squashed_sample(mean, log_std, eps)
+    return (alpha * logp - critic(obs, a).amin(0)).mean(), logp
+
+
+@pytest.mark.parametrize("batch_size", [32, 7])
+def test_update_gradients_match_autograd(batch_size) -> None:
     agent = SAC(OBS, ACT, SMALL, seed=6)
+    for i in range(3):  # a non-trivial state: the actor head is no longer zero, alpha moved
+        agent.update(make_batch(n=batch_size, seed=i))
+    with torch.no_grad():  # push some log_std outside the clamp range: its gradient must be 0
+        agent.actor.biases[-1][..., ACT] = 5.0
     before = copy.deepcopy(agent)
     gen = copy.deepcopy(agent._update_gen)
-    agent.update(batch)
-    eps_next, eps = torch.randn(32, ACT, generator=gen), torch.randn(32, ACT, generator=gen)
-    critic_loss = before._compute_losses(*batch, eps_next, eps)[0]
+    batch = make_batch(n=batch_size, seed=10)
+    metrics = agent.update(batch)
+    eps_next = torch.randn(batch_size, ACT, generator=gen)
+    eps = torch.randn(batch_size, ACT, generator=gen)
+    alpha = before.log_alpha.detach().exp()
+    tol = dict(rtol=1e-4, atol=1e-6)
+
+    # Critics: the gradient of the critic loss alone (the actor step adds nothing to it).
+    critic_loss = ref_critic_loss(before, batch, alpha, eps_next)
     expected = torch.autograd.grad(critic_loss, list(before.critic.parameters()))
     for p, g in zip(agent.critic.parameters(), expected, strict=True):
-        torch.testing.assert_close(p.grad, g, rtol=1e-6, atol=1e-7)
+        torch.testing.assert_close(p.grad, g, **tol)
+    torch.testing.assert_close(metrics["critic_loss"], critic_loss.detach(), **tol)
+    q_mean = before.critic(batch.obs, batch.action).mean().detach()
+    torch.testing.assert_close(metrics["q_mean"], q_mean, **tol)
+
+    # Actor: through the critics *after* their step (agent.critic now), from the old actor.
+    actor_loss, logp = ref_actor_loss(before.actor, agent.critic, batch.obs, alpha, eps)
+    expected = torch.autograd.grad(actor_loss, list(before.actor.parameters()))
+    for p, g in zip(agent.actor.parameters(), expected, strict=True):
+        torch.testing.assert_close(p.grad, g, **tol)
+    assert torch.equal(agent.actor.weights[-1].grad[..., ACT], torch.zeros(1, 64))  # clamped
+    torch.testing.assert_close(metrics["actor_loss"], actor_loss.detach(), **tol)
+    torch.testing.assert_close(metrics["entropy"], -logp.mean().detach(), **tol)
+
+    # Temperature: d/dlog_alpha of -(log_alpha * (logp + target_entropy)).mean().
+    alpha_loss = -(before.log_alpha * (logp.detach() + agent.target_entropy)).mean()
+    (expected,) = torch.autograd.grad(alpha_loss, [before.log_alpha])
+    torch.testing.assert_close(agent.log_alpha.grad, expected, **tol)
+    torch.testing.assert_close(metrics["alpha_loss"], alpha_loss.detach(), **tol)
+    torch.testing.assert_close(metrics["alpha"], alpha)
+
+    # And the optimizers applied exactly those gradients (one Adam step from `before`).
+    ref_opt = torch.optim.Adam(before.critic.parameters(), lr=3e-4, betas=(0.9, 0.999))
+    ref_opt.load_state_dict(before.critic_opt.state_dict())
+    for p, g in zip(before.critic.parameters(), agent.critic.parameters(), strict=True):
+        p.grad = g.grad.clone()
+    ref_opt.step()
+    for p, q in zip(before.critic.parameters(), agent.critic.parameters(), strict=True):
+        torch.testing.assert_close(p, q, rtol=0, atol=1e-6)
+
+
+def test_actor_step_leaves_critic_gradients_and_weights_alone() -> None:
+    agent = SAC(OBS, ACT, SMALL, seed=6)
+    for i in range(2):
+        agent.update(make_batch(seed=i))
+    batch = make_batch(seed=5)
+    ws = agent._workspace(32)
+    alpha = agent.log_alpha.detach().exp()
+    eps_next, eps = torch.randn(32, ACT), torch.randn(32, ACT)
+    with torch.no_grad():
+        agent._critic_step(ws, *batch, alpha, eps_next)
+        critic_grads = [p.grad.clone() for p in agent.critic.parameters()]
+        critic_params = [p.detach().clone() for p in agent.critic.parameters()]
+        actor_grads = [p.grad.clone() for p in agent.actor.parameters()]
+        agent._actor_step(ws, batch.obs, alpha, eps)
+    for p, g, w in zip(agent.critic.parameters(), critic_grads, critic_params, strict=True):
+        assert torch.equal(p.grad, g) and torch.equal(p, w)
+    assert all(
+        not torch.equal(p.grad, g)
+        for p, g in zip(agent.actor.parameters(), actor_grads, strict=True)
+    )
 
 
 def test_critic_loss_decreases_on_a_fixed_regression_batch() -> None:
@@ -304,7 +367,11 @@ def test_config_defaults_are_the_papers() -> None:
     assert c.tau == 0.005 and c.init_temperature == 0.1 and not c.compile
     agent = SAC(OBS, ACT, c)
     assert agent.target_entropy == -ACT
-    assert [tuple(w.shape) for w in agent.actor.weights] == [(OBS, 512), (512, 512), (512, 4)]
+    assert [tuple(w.shape) for w in agent.actor.weights] == [
+        (1, OBS, 512),
+        (1, 512, 512),
+        (1, 512, 4),
+    ]
     assert [tuple(w.shape) for w in agent.critic.weights] == [
         (2, OBS + ACT, 512),
         (2, 512, 512),
@@ -347,9 +414,15 @@ def test_config_edges_are_accepted() -> None:
     SACConfig(gamma=1.0, tau=1.0)  # both closed at 1
 
 
-def test_actor_forward_matches_module() -> None:
+def test_stacked_forward_is_per_net_linear_relu() -> None:
     agent = SAC(OBS, ACT, SMALL)
-    x = torch.randn(4, OBS)
-    m1, s1 = agent.actor(x)
-    m2, s2 = actor_forward(agent.actor.layers(), x)
-    assert torch.equal(m1, m2) and torch.equal(s1, s2)
+    obs, act = torch.randn(5, OBS), torch.rand(5, ACT)
+    q = agent.critic(obs, act)
+    x = torch.cat((obs, act), -1)
+    for i in range(2):  # critic i alone, as nn.Linear-style layers
+        h = x
+        for layer, (w, b) in enumerate(agent.critic.layers()):
+            h = h @ w[i] + b[i, 0]
+            h = h.relu() if layer < 2 else h
+        torch.testing.assert_close(q[i], h[:, 0])
+    assert mlp_forward(agent.critic.layers(), x.unsqueeze(0)).shape == (2, 5, 1)
