@@ -111,6 +111,7 @@ def test_deterministic_act_is_tanh_of_mean_and_in_bounds() -> None:
     one = agent.act(obs[5], deterministic=True)
     assert one.shape == (ACT,)
     np.testing.assert_allclose(one, expected[5], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(agent.act(obs[::-1], True), expected[::-1], rtol=0, atol=1e-6)
     # float64 input is accepted; stochastic actions are in bounds and differ from the mean.
     stoch = agent.act(obs.astype(np.float64))
     assert stoch.dtype == np.float32 and np.abs(stoch).max() <= 1.0

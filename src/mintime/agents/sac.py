@@ -403,7 +403,8 @@ class SAC:
         ``deterministic=True`` gives ``tanh(mean)`` (evaluation); otherwise a sample from the
         agent's act generator (exploration).
         """
-        x = torch.from_numpy(np.asarray(obs, dtype=np.float32))  # no copy for float32 input
+        # No copy for contiguous float32 input (from_numpy rejects negative strides, hence this).
+        x = torch.from_numpy(np.ascontiguousarray(obs, dtype=np.float32))
         single = x.ndim == 1
         if single:
             x = x.unsqueeze(0)
