@@ -333,6 +333,37 @@ def test_save_load_resume_is_exact() -> None:
         assert torch.equal(opt_s.state[ps]["exp_avg_sq"], opt_r.state[pr]["exp_avg_sq"])
 
 
+def test_loads_the_earlier_development_layout() -> None:
+    # Runs started with the first version of this file saved the actor as plain 2-D layers and
+    # the target critic under "critic_target"; their checkpoints and snapshots must still load.
+    agent = SAC(OBS, ACT, SMALL, seed=3)
+    for i in range(3):
+        agent.update(make_batch(seed=i))
+    state = copy.deepcopy(agent.state_dict())
+    flat = {
+        k: v.reshape(v.shape[1:]) if k.startswith("weights") else v.reshape(-1)
+        for k, v in state["actor"].items()
+    }
+    state["actor"] = flat
+    state["critic_target"] = state.pop("target_critic")
+    for st in state["actor_opt"]["state"].values():
+        for k in ("exp_avg", "exp_avg_sq"):
+            st[k] = st[k].reshape(-1, st[k].shape[-1]).squeeze(0)
+    resumed = SAC(OBS, ACT, SMALL, seed=0)
+    resumed.load_state_dict(state)
+    assert all(torch.equal(x, y) for x, y in zip(params(agent), params(resumed), strict=True))
+    batch = make_batch(seed=9)
+    agent.update(batch)
+    resumed.update(batch)
+    assert all(torch.equal(x, y) for x, y in zip(params(agent), params(resumed), strict=True))
+    snap = agent.policy_state_dict()
+    snap["actor"] = {k: v.reshape(flat[k].shape) for k, v in snap["actor"].items()}
+    obs = np.random.default_rng(0).normal(size=(4, OBS))
+    np.testing.assert_array_equal(
+        SAC.from_policy_state_dict(snap).act(obs, True), agent.act(obs, True)
+    )
+
+
 def test_load_state_dict_rejects_other_dims() -> None:
     state = SAC(OBS, ACT, SMALL).state_dict()
     with pytest.raises(ValueError, match="obs_dim"):

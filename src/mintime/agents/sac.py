@@ -310,6 +310,26 @@ def _adam(params, lr: float, betas: tuple[float, float]) -> torch.optim.Adam:
         return torch.optim.Adam(params, lr=lr, betas=betas, foreach=True)
 
 
+def _reshape_to(t: Any, shape: torch.Size) -> Any:
+    """``t`` reshaped to ``shape`` if it holds the same number of elements in another shape."""
+    if (
+        isinstance(t, torch.Tensor)
+        and t.ndim > 0
+        and t.shape != shape
+        and t.numel() == shape.numel()
+    ):
+        return t.reshape(shape)
+    return t
+
+
+def _like(saved: dict[str, torch.Tensor], own: dict[str, torch.Tensor]) -> dict[str, Any]:
+    """Accept actor tensors saved before the actor became a stack of one net (development
+    versions stored weights ``(in, out)`` and biases ``(out,)``, now ``(1, in, out)`` and
+    ``(1, 1, out)``): same numbers, other shape. Anything else is left for ``load_state_dict``
+    to reject."""
+    return {k: _reshape_to(v, own[k].shape) if k in own else v for k, v in saved.items()}
+
+
 class SAC:
     """Soft Actor-Critic agent: ``act``, ``update``, and state for resume and snapshots.
 
@@ -624,12 +644,22 @@ class SAC:
                 f"agent state is for obs_dim={state['obs_dim']}, act_dim={state['act_dim']}, "
                 f"not {self.obs_dim}, {self.act_dim}"
             )
-        self.actor.load_state_dict(state["actor"])
+        self.actor.load_state_dict(_like(state["actor"], self.actor.state_dict()))
         self.critic.load_state_dict(state["critic"])
-        self.target_critic.load_state_dict(state["target_critic"])
+        # "critic_target": the key of early development checkpoints.
+        self.target_critic.load_state_dict(state.get("target_critic", state.get("critic_target")))
         with torch.no_grad():
             self.log_alpha.copy_(state["log_alpha"])
-        self.actor_opt.load_state_dict(state["actor_opt"])
+        actor_opt = state["actor_opt"]
+        shapes = dict(enumerate(p.shape for p in self.actor.parameters()))
+        actor_opt = {
+            **actor_opt,
+            "state": {
+                i: {k: _reshape_to(v, shapes[i]) for k, v in st.items()}
+                for i, st in actor_opt["state"].items()
+            },
+        }
+        self.actor_opt.load_state_dict(actor_opt)
         self.critic_opt.load_state_dict(state["critic_opt"])
         self.alpha_opt.load_state_dict(state["alpha_opt"])
         self._update_gen.set_state(state["update_gen"].cpu())
@@ -653,7 +683,7 @@ class SAC:
         config = SACConfig(**{k: v for k, v in state["config"].items() if k in known})
         config.compile = False  # an evaluation agent never updates
         agent = cls(state["obs_dim"], state["act_dim"], config, device=device)
-        agent.actor.load_state_dict(state["actor"])
+        agent.actor.load_state_dict(_like(state["actor"], agent.actor.state_dict()))
         agent.critic.load_state_dict(state["critic"])
         agent.target_critic.load_state_dict(state["critic"])
         with torch.no_grad():
