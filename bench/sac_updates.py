@@ -203,6 +203,46 @@ def act_latency(fn, seconds: float = 1.0) -> float:
 
 
 # -------------------------------------------------------------------------------- main
+# ------------------------------------------------------------------------- training loop
+def loop_rates(steps: int, warmup: int = 1000) -> dict[str, float]:
+    """Env steps/s of the whole training loop, mintime's `Trainer` vs SB3's `SAC.learn`.
+
+    Both train reacher-easy (min-time, time limit 1000) from scratch for `warmup` + `steps` env
+    steps with Appendix A.1's settings (updates every 2 env steps after the warm-up) on the
+    threads already set. Construction is outside the timing; mintime's end-of-run snapshot,
+    checkpoint and learning curve are inside it.
+    """
+    import tempfile
+
+    import matplotlib.pyplot  # noqa: F401  (imports outside the timing, for both)
+    import torch.utils.tensorboard
+    from stable_baselines3 import SAC as SB3SAC
+
+    import mintime
+    from mintime.config import TrainConfig
+    from mintime.loop import Trainer
+    from mintime.rundir import RunDir
+
+    total = warmup + steps
+    config = TrainConfig(env="reacher-easy", steps=total, warmup=warmup, device="cpu",
+                         threads=torch.get_num_threads())
+    with tempfile.TemporaryDirectory() as tmp:
+        trainer = Trainer(config, RunDir.create(Path(tmp) / "run", config), quiet=True)
+        start = time.perf_counter()
+        trainer.train()
+        ours = total / (time.perf_counter() - start)
+
+    env = mintime.make("reacher-easy", formulation="min-time", seed=0)
+    model = SB3SAC("MlpPolicy", env, policy_kwargs=dict(net_arch=list(HIDDEN)),
+                   learning_rate=3e-4, batch_size=BATCH, buffer_size=100_000, gamma=0.99,
+                   tau=0.005, ent_coef="auto_0.1", train_freq=2, gradient_steps=1,
+                   learning_starts=warmup, device="cpu", seed=0)
+    start = time.perf_counter()
+    model.learn(total_timesteps=total)
+    sb3 = total / (time.perf_counter() - start)
+    return {"mintime": ours, "sb3": sb3}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--updates", type=int, default=2000, help="timed updates per side")
@@ -213,6 +253,9 @@ def main() -> None:
         "--flush-denormal", action="store_true", help="torch.set_flush_denormal(True), both sides"
     )
     parser.add_argument("--json", type=Path, default=None, help="write the results here")
+    parser.add_argument("--loop-steps", type=int, default=2000,
+                        help="env steps after the 1000 warm-up for the training-loop "
+                        "comparison (0 skips it)")
     args = parser.parse_args()
     if args.flush_denormal:  # before any parallel op, so the worker threads inherit it
         torch.set_flush_denormal(True)
@@ -297,8 +340,20 @@ def main() -> None:
     for name, s in lat.items():
         print(f"| {name:<37} | {1e6 * s:4.0f} us |")
 
+    loop = loop_rates(args.loop_steps) if args.loop_steps > 0 else None
+    if loop is not None:
+        print()
+        print(f"training loop, reacher-easy min-time, 1000 warm-up + {args.loop_steps} env steps "
+              f"(updates every 2):")
+        print("| loop                                  | env steps/s | vs SB3 |")
+        print("|---------------------------------------|-------------|--------|")
+        print(f"| {'stable-baselines3 SAC.learn':<37} | {loop['sb3']:11.1f} | 1.00x |")
+        print(f"| {'mintime train (Trainer)':<37} | {loop['mintime']:11.1f} | "
+              f"{loop['mintime'] / loop['sb3']:5.2f}x |")
+
     if args.json is not None:
         result: dict[str, Any] = {
+            "training_loop_steps_per_s": loop,
             "torch": torch.__version__,
             "threads": args.threads,
             "compile": args.compile,

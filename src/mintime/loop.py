@@ -77,6 +77,10 @@ class Trainer:
         self.config = config
         self.run = run
         self.quiet = quiet
+        # Subnormal floats (Adam moments of dead ReLU units) slow CPU matmuls up to 1.7x after
+        # a few hundred updates; flush them. Set before any parallel op so the worker threads
+        # inherit it.
+        torch.set_flush_denormal(True)
         if config.threads is not None:
             torch.set_num_threads(config.threads)
         self.device = resolve_device(config.device)
