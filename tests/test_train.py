@@ -118,6 +118,15 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, args, message):
     assert not run.exists()
 
 
+def test_unwritable_run_directory_exit_2(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    assert train(*FAST, "--steps", "100", "--run-dir", str(blocker / "run")) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "cannot create run directory" in err
+    assert blocker.read_text() == "not a directory"
+
+
 def test_corrupt_config_file_exit_2(tmp_path, capsys):
     bad = tmp_path / "bad.yaml"
     bad.write_text("steps: [unclosed\n")

@@ -113,9 +113,12 @@ class RunDir:
                 f"run directory {run.path} already exists; continue it with "
                 f"--resume {run.path} or choose another --run-dir"
             )
-        run.checkpoints.mkdir(parents=True, exist_ok=True)
-        run.snapshots.mkdir(exist_ok=True)
-        run.write_config(config)
+        try:
+            run.checkpoints.mkdir(parents=True, exist_ok=True)
+            run.snapshots.mkdir(exist_ok=True)
+            run.write_config(config)
+        except OSError as error:
+            raise UserError(f"cannot create run directory {run.path}: {error.strerror}") from None
         return run
 
     @classmethod
