@@ -22,6 +22,9 @@ import yaml
 from mintime.agents.sac import SACConfig
 from mintime.errors import UserError
 
+# Fields that record what a run decided (not settings): in config.yaml, never flags.
+RECORD_FIELDS = ("auto_time_limit",)
+
 # Config fields that only apply to some formulations; the others ignore them.
 FORMULATION_FIELDS = {
     "min-time": ("time_limit", "reset_penalty"),
@@ -222,6 +225,8 @@ def add_config_flags(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("configuration (every field of config.yaml)")
     defaults = TrainConfig()
     for f in fields(TrainConfig):
+        if f.name in RECORD_FIELDS:
+            continue
         flag = "--" + f.name.replace("_", "-")
         default = getattr(defaults, f.name)
         help_text = f"default: {_show(default)}"
