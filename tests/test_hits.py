@@ -187,11 +187,15 @@ def make_result(target_hits, time_limits=(10, 100, 1000), steps=20_000) -> hits.
                            target_hits, zeros, zeros + steps)
 
 
-def test_t_quantiles():
-    assert hits.t_quantile_975(1) == pytest.approx(12.706, abs=1e-3)
-    assert hits.t_quantile_975(29) == pytest.approx(2.0452, abs=1e-4)
-    for df, expected in [(31, 2.0395), (40, 2.0211), (60, 2.0003), (120, 1.9799)]:
-        assert hits.t_quantile_975(df) == pytest.approx(expected, abs=2e-4)
+def test_mean_ci95_uses_students_t():
+    from mintime.stats import mean_ci95
+
+    mean, low, high = mean_ci95(np.array([[1.0, 2.0, 3.0], [5.0, 5.0, 5.0]]), axis=1)
+    np.testing.assert_allclose(mean, [2.0, 5.0])
+    # t(0.975, 2 df) = 4.3027 from tables; standard error 1/sqrt(3) and 0
+    np.testing.assert_allclose(high - mean, [4.3027 / np.sqrt(3), 0.0], rtol=1e-4, atol=1e-12)
+    np.testing.assert_allclose(mean - low, high - mean)
+    assert np.all(np.isnan(mean_ci95(np.array([3.0]))[1:]))
 
 
 def test_mean_and_confidence_interval():
@@ -200,7 +204,7 @@ def test_mean_and_confidence_interval():
     low, high = result.ci95()
     # standard deviations 1, 0 and sqrt(300); t(0.975, 2 df) = 4.3027
     half = 4.3027 * np.array([1.0, 0.0, np.sqrt(300)]) / np.sqrt(3)
-    np.testing.assert_allclose(high - result.mean(), half, rtol=1e-6, atol=1e-12)
+    np.testing.assert_allclose(high - result.mean(), half, rtol=1e-4, atol=1e-12)
     np.testing.assert_allclose(low, np.maximum(result.mean() - half, 0))  # counts: >= 0
     assert low[2] == 0.0
     summary = result.summary()

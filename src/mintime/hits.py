@@ -58,6 +58,7 @@ from typing import Any
 import numpy as np
 
 from mintime.errors import UserError
+from mintime.stats import mean_ci95
 
 POLICIES = ("squashed", "gaussian", "uniform")
 #: Sec. 6: "an average of 10 target hits per 20K steps is sufficient for successful learning".
@@ -140,13 +141,8 @@ class HitsResult:
 
         The lower end is clipped at 0 (hits are counts); NaN with one seed.
         """
-        n = len(self.seeds)
-        mean = self.mean()
-        if n < 2:
-            nan = np.full_like(mean, np.nan)
-            return nan, nan.copy()
-        half = t_quantile_975(n - 1) * self.target_hits.std(axis=1, ddof=1) / math.sqrt(n)
-        return np.maximum(mean - half, 0.0), mean + half
+        _, low, high = mean_ci95(self.target_hits, axis=1)
+        return np.maximum(low, 0.0), high
 
     def summary(self) -> list[dict[str, Any]]:
         """One row per time limit: mean, 95% CI, min and max target hits."""
@@ -167,23 +163,6 @@ class HitsResult:
             for i, t in enumerate(self.time_limits)
             for j, s in enumerate(self.seeds)
         ]
-
-
-# Student's t 0.975 quantiles for 1..30 degrees of freedom (standard tables).
-_T975 = (12.7062, 4.3027, 3.1824, 2.7764, 2.5706, 2.4469, 2.3646, 2.3060, 2.2622, 2.2281,
-         2.2010, 2.1788, 2.1604, 2.1448, 2.1314, 2.1199, 2.1098, 2.1009, 2.0930, 2.0860,
-         2.0796, 2.0739, 2.0687, 2.0639, 2.0595, 2.0555, 2.0518, 2.0484, 2.0452, 2.0423)
-
-
-def t_quantile_975(df: int) -> float:
-    """Student's t 0.975 quantile: a table to 30 degrees of freedom, then Cornish-Fisher."""
-    if df < 1:
-        raise ValueError(f"degrees of freedom must be >= 1, got {df}")
-    if df <= len(_T975):
-        return _T975[df - 1]
-    z = 1.959963984540054
-    return (z + (z**3 + z) / (4 * df) + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * df**2)
-            + (3 * z**7 + 19 * z**5 + 17 * z**3 - 15 * z) / (384 * df**3))
 
 
 # -- counting -------------------------------------------------------------------------------
