@@ -116,7 +116,7 @@ def _no_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _commands() -> list[Command]:
     """(name and help, argument builder, handler) of each sub-command."""
-    from mintime import hits
+    from mintime import evaluate, hits
 
     commands: list[Command] = [
         ("envs: list environments, formulations and options", _no_arguments, _envs_command),
@@ -124,6 +124,8 @@ def _commands() -> list[Command]:
          _train_command),
         ("hits: initial-policy target hits per time limit, and the time limit to use "
          "(Sec. 5)", hits.add_arguments, hits.command),
+        ("evaluate: steps to goal and steps on goal of a run's policy (Sec. 4)",
+         evaluate.add_arguments, evaluate.command),
     ]
     return commands
 
