@@ -61,15 +61,15 @@ def _train_command(args: argparse.Namespace) -> int:
     flags = flag_values(args)
     try:
         if args.resume:
-            extra = sorted(set(flags) - {"steps"})
-            if args.config or args.run_dir or extra:
-                changed = ", ".join(["--config"] * bool(args.config)
-                                    + ["--run-dir"] * bool(args.run_dir)
-                                    + ["--" + e.replace("_", "-") for e in extra])
+            refused = ["--" + name.replace("_", "-") for name in sorted(set(flags) - {"steps"})]
+            refused = ["--config"] * bool(args.config) + ["--run-dir"] * bool(args.run_dir) \
+                + refused
+            if refused:
                 raise UserError(f"--resume continues a run as configured; only --steps may "
-                                f"change (got {changed})")
-            steps = TrainConfig.from_dict({"steps": flags["steps"]}, "--steps").steps \
-                if "steps" in flags else None
+                                f"change (got {', '.join(refused)})")
+            # The new budget is checked as any config value is.
+            steps = (TrainConfig.from_dict({"steps": flags["steps"]}, "--steps").steps
+                     if "steps" in flags else None)
             status = resume(args.resume, steps=steps, quiet=args.quiet)
             run_dir = Path(args.resume)
         else:
