@@ -116,7 +116,7 @@ def _no_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _commands() -> list[Command]:
     """(name and help, argument builder, handler) of each sub-command."""
-    from mintime import evaluate, hits
+    from mintime import evaluate, hits, plots
 
     commands: list[Command] = [
         ("envs: list environments, formulations and options", _no_arguments, _envs_command),
@@ -126,6 +126,8 @@ def _commands() -> list[Command]:
          "(Sec. 5)", hits.add_arguments, hits.command),
         ("evaluate: steps to goal and steps on goal of a run's policy (Sec. 4)",
          evaluate.add_arguments, evaluate.command),
+        ("plot: curves across seeds with bootstrap CIs, evaluation bars, the hit histogram",
+         plots.add_arguments, plots.command),
     ]
     return commands
 
