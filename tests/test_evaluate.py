@@ -93,3 +93,170 @@ def test_evaluate_bad_input_exit_2(trained_run, capsys, args, message):
 def test_evaluate_missing_run_exit_2(tmp_path, capsys):
     assert main(["evaluate", str(tmp_path / "nothing")]) == 2
     assert "not a run directory" in capsys.readouterr().err
+
+
+# -- batched episodes ------------------------------------------------------------------------
+@pytest.mark.parametrize(("env_id", "options"), [
+    ("reacher-easy", {"velocity_tolerance": (0.5, 1.2)}),
+    ("reacher-hard", {}),
+    ("ball-in-cup", {}),
+])
+def test_mujoco_batch_follows_each_env_bit_for_bit(env_id, options):
+    # Lane i of the batched physics is the env built with seed i: the same resets (new goal
+    # and goal-keeping), observations, goal tests and distances, exactly.
+    from mintime.envs.batched import EnvList, MuJoCoBatch, make_batch
+    from mintime.envs.registry import get_spec
+
+    seeds = [3, 7, 11, 5]
+    batch = make_batch(env_id, options, seeds, threads=2)
+    assert isinstance(batch, MuJoCoBatch)
+    envs = EnvList([get_spec(env_id).factory(seed=s, **options) for s in seeds])
+    lanes = np.arange(4)
+    np.testing.assert_array_equal(batch.reset(lanes, False), envs.reset(lanes, False))
+    rng = np.random.default_rng(0)
+    for t in range(240):
+        some = lanes if t % 3 else np.array([0, 2])  # not every lane steps every time
+        actions = rng.uniform(-1, 1, (len(some), batch.env.action_space.shape[0]))
+        for ours, theirs in zip(batch.step(actions, some), envs.step(actions, some),
+                                strict=True):
+            np.testing.assert_array_equal(ours, theirs)
+        if t % 60 == 59:
+            subset, keep = np.array([1, 3]), t % 120 == 59
+            np.testing.assert_array_equal(batch.reset(subset, keep), envs.reset(subset, keep))
+
+
+class RandomInit:
+    """An untrained SAC actor: a real network, deterministic actions."""
+
+    def __new__(cls, obs_dim, act_dim, seed=0):
+        from mintime.agents.sac import SAC, SACConfig
+
+        return SAC(obs_dim, act_dim, SACConfig(hidden=(16, 16)), seed=seed)
+
+
+def test_minimum_time_rollout_matches_the_formulation():
+    # Per lane: the return, env steps and timeouts the MinimumTime wrapper gives for the
+    # same policy on the env with the lane's seed, cut at the same cap.
+    from mintime.envs.batched import make_batch
+    from mintime.evaluate import minimum_time_rollout
+
+    seeds = [1, 2, 3, 4, 5, 6]
+    time_limit, penalty, cap = 7, 3, 60
+    policy = RandomInit(4, 2, seed=1)
+    options = {"pos_tolerance": 0.3, "vel_tolerance": 0.5}
+    got = minimum_time_rollout(policy, make_batch("dot-reacher-easy", options, seeds),
+                               time_limit, penalty, cap)
+    for i, s in enumerate(seeds):
+        env = mintime.make("dot-reacher-easy", formulation="min-time", time_limit=time_limit,
+                           reset_penalty=penalty, seed=s, **options)
+        obs, _ = env.reset()
+        steps = 0
+        while True:
+            obs, _, terminated, truncated, info = env.step(policy.act(obs, deterministic=True))
+            steps += 1
+            if terminated or steps >= cap:
+                break
+            if truncated:
+                obs, _ = env.reset()
+        open_episode = env.get_state()["formulation"]["episode"]
+        expected = info["task_episode"]["return"] if terminated else open_episode["return_"]
+        assert got.returns[i] == expected
+        assert got.env_steps[i] == steps and got.reached[i] == terminated
+    assert got.reached.any() and not got.reached.all()  # both kinds of episode occur
+    assert (got.timeouts > 0).any()
+
+
+def test_cross_evaluate_returns_match_the_formulations():
+    from mintime.evaluate import FIXED_EPISODE_STEPS, cross_evaluate, episode_seeds
+
+    policy = RandomInit(6, 2, seed=2)
+    scores = cross_evaluate(policy, "reacher-easy", {}, episodes=3, seed=5,
+                            time_limit=40, reset_penalty=5)
+    assert [s.formulation for s in scores] == ["guiding", "contact", "min-time"]
+    for score in scores[:2]:
+        for i, s in enumerate(episode_seeds(5, 3)):
+            env = mintime.make("reacher-easy", formulation=score.formulation, seed=s)
+            obs, _ = env.reset()
+            for _ in range(FIXED_EPISODE_STEPS):
+                obs, _, _, truncated, info = env.step(policy.act(obs, deterministic=True))
+            assert truncated
+            assert score.returns[i] == pytest.approx(info["task_episode"]["return"], abs=1e-9)
+            assert score.steps_on_goal[i] == info["task_episode"]["steps_on_goal"]
+    row = scores[2].row(100)
+    assert row["formulation"] == "min-time" and row["steps_on_goal_mean"] is None
+    assert row["episodes"] == 3 and row["return_mean"] <= -1
+
+
+# -- evaluation during training and afterwards -------------------------------------------------
+TINY = ["--env", "dot-reacher-easy", "--time-limit", "30", "--hidden", "16,16", "--steps",
+        "600", "--warmup", "100", "--batch-size", "16", "--threads", "1", "--quiet",
+        "--save-every", "200"]
+
+
+def _rows(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_eval_every_writes_eval_csv_and_leaves_training_unchanged(tmp_path):
+    from mintime.evaluate import EVAL_COLUMNS
+
+    assert main(["train", *TINY, "--run-dir", str(tmp_path / "plain")]) == 0
+    assert main(["train", *TINY, "--eval-every", "200", "--eval-episodes", "3", "--run-dir",
+                 str(tmp_path / "eval")]) == 0
+    rows = _rows(tmp_path / "eval" / "eval.csv")
+    assert tuple(rows[0]) == EVAL_COLUMNS
+    assert [(r["step"], r["formulation"]) for r in rows] == [
+        (str(s), f) for s in (200, 400, 600) for f in ("guiding", "contact", "min-time")]
+    assert all(r["episodes"] == "3" and 0 <= int(r["reached"]) <= 3 for r in rows)
+    assert not (tmp_path / "plain" / "eval.csv").exists()
+
+    def trajectory(run):
+        return [{k: v for k, v in r.items() if k != "wall_time"}
+                for r in _rows(tmp_path / run / "episodes.csv")]
+
+    assert trajectory("plain") == trajectory("eval")  # evaluating drew no training randomness
+
+    # Afterwards, from the snapshots: the same protocol gives the same numbers.
+    before = _rows(tmp_path / "eval" / "eval.csv")
+    assert main(["evaluate", str(tmp_path / "eval"), "--all-snapshots", "--formulation",
+                 "guiding", "--episodes", "4"]) == 0
+    after = _rows(tmp_path / "eval" / "eval.csv")
+    assert [r for r in after if r["formulation"] != "guiding"] == \
+        [r for r in before if r["formulation"] != "guiding"]
+    guiding = [r for r in after if r["formulation"] == "guiding"]
+    assert [r["step"] for r in guiding] == ["200", "400", "600"]
+    assert {r["episodes"] for r in guiding} == {"4"}
+
+
+def test_evaluate_all_snapshots_formulation_on_a_run_without_eval(tmp_path, capsys):
+    from mintime.evaluate import cross_evaluate, load_policy, run_limits
+    from mintime.loop import seeds
+
+    run = tmp_path / "run"
+    assert main(["train", *TINY, "--run-dir", str(run)]) == 0
+    assert main(["evaluate", str(run), "--all-snapshots", "--formulation", "all",
+                 "--episodes", "3", "--seed", str(seeds(0)["eval"])]) == 0
+    assert "min-time scored with time limit 30, reset penalty 20" in capsys.readouterr().out
+    rows = _rows(run / "eval.csv")
+    assert len(rows) == 9  # 3 snapshots x 3 formulations
+    # Exactly what training's evaluation computes for the same snapshot and seed.
+    config = mintime.config.load_config(run / "config.yaml")
+    scores = cross_evaluate(load_policy(run / "snapshots" / "step_400.pt"), config.env,
+                            config.env_kwargs, 3, seeds(0)["eval"], **run_limits(config))
+    for score in scores:
+        row = next(r for r in rows if r["step"] == "400" and r["formulation"] ==
+                   score.formulation)
+        assert float(row["return_mean"]) == pytest.approx(score.returns.mean(), abs=1e-6)
+
+
+def test_evaluate_formulation_refuses_a_run_still_writing_eval_csv(tmp_path, capsys):
+    run = tmp_path / "run"
+    assert main(["train", *TINY, "--eval-every", "300", "--eval-episodes", "2", "--run-dir",
+                 str(run)]) == 0
+    (run / "summary.json").unlink()  # as if it were still training
+    before = (run / "eval.csv").read_bytes()
+    assert main(["evaluate", str(run), "--formulation", "contact"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "eval.csv" in err
+    assert (run / "eval.csv").read_bytes() == before

@@ -258,7 +258,8 @@ def _wait_for(predicate, timeout: float = 120.0) -> None:
 
 
 def test_sigkill_at_any_moment_then_resume_gives_the_uninterrupted_episodes(tmp_path):
-    args = [*FAST, "--steps", "5000", "--checkpoint-every", "600", "--save-every", "1000"]
+    args = [*FAST, "--steps", "5000", "--checkpoint-every", "600", "--save-every", "1000",
+            "--eval-every", "900", "--eval-episodes", "2"]
     reference = _spawn([*args, "--run-dir", str(tmp_path / "ref")])
     victim = _spawn([*args, "--run-dir", str(tmp_path / "victim")])
     checkpoints = tmp_path / "victim" / "checkpoints"
@@ -275,6 +276,9 @@ def test_sigkill_at_any_moment_then_resume_gives_the_uninterrupted_episodes(tmp_
     assert len(ref_rows) > 50
     assert without_wall_time(read_rows(tmp_path / "victim" / "episodes.csv")) == \
         without_wall_time(ref_rows)
+    ref_eval = read_rows(tmp_path / "ref" / "eval.csv")
+    assert len(ref_eval) == 3 * 5  # steps 900, 1800, ..., 4500
+    assert read_rows(tmp_path / "victim" / "eval.csv") == ref_eval
 
 
 def test_sigterm_checkpoints_and_exits_cleanly(tmp_path):

@@ -58,6 +58,10 @@ class TrainConfig(SACConfig):
     save_every: int = 10_000
     checkpoint_every: int = 10_000
     log_every: int = 1000
+    #: Every this many steps, score the current policy on all three formulations of the task
+    #: (`eval.csv`); 0: never.
+    eval_every: int = 0
+    eval_episodes: int = 10
     device: str = "auto"
     # The diagnostic behind --time-limit auto (fewer seeds than `mintime hits`' 30).
     hits_seeds: int = 5
@@ -80,6 +84,11 @@ class TrainConfig(SACConfig):
                             f"{self.time_limit!r}")
         if self.hits_seeds <= 0 or self.hits_steps <= 0:
             raise UserError("hits_seeds and hits_steps must be positive")
+        if self.eval_every < 0:
+            raise UserError(f"eval_every must be non-negative (0: no evaluation), got "
+                            f"{self.eval_every}")
+        if self.eval_episodes <= 0:
+            raise UserError(f"eval_episodes must be positive, got {self.eval_episodes}")
         if self.warmup < 0:
             raise UserError(f"warmup must be non-negative, got {self.warmup}")
         if self.device not in ("auto", "cpu", "cuda") and not self.device.startswith("cuda:"):

@@ -1,19 +1,28 @@
-"""Steps to goal and steps on goal of a trained policy (the paper's Sec. 4 evaluation).
+"""Evaluation of trained policies: steps to goal and steps on goal (the paper's Sec. 4), and
+returns on every formulation of the task (the cross-formulation evaluation).
 
-The deterministic (mean) policy runs fixed-length episodes that do not end at the goal. Per
-episode, `steps_to_goal` is the number of steps taken when the goal test first held (an
-episode that never gets there is counted and reported, never hidden) and `steps_on_goal` the
-number of steps at which it held. The episodes are stepped as one batch, with one batched actor
-forward per step, so the paper's size (500 episodes x 5000 steps per policy) is practical.
+Steps to goal / steps on goal: the deterministic (mean) policy runs fixed-length episodes that
+do not end at the goal. Per episode, `steps_to_goal` is the number of steps taken when the goal
+test first held (an episode that never gets there is counted and reported, never hidden) and
+`steps_on_goal` the number of steps at which it held. The goal test is the env's in-target test
+(the guiding and contact formulations' goal: no velocity condition), with the run's
+`env_kwargs` and any given here on top, so policies of every formulation are judged alike.
 
-The goal test is the env's in-target test (the guiding and contact formulations' goal: no
-velocity condition), with the run's `env_kwargs` and any given here on top, so policies of
-every formulation are judged alike.
+Cross-formulation scores (`mintime train --eval-every`, `mintime evaluate --formulation`): the
+same policy on the guiding and the contact task (returns over 1000 steps) and on the
+minimum-time task (the run's time limit and reset penalty where it has them, else 1000 and 20;
+an episode is cut at 5,000 env steps and then counts as a failure, with the return it had).
+
+Episodes are stepped as one batch (`mintime.envs.batched`: MuJoCo's batched physics for the
+dm_control tasks), with one batched actor forward per step, so the paper's size (500 episodes x
+5000 steps per policy) takes seconds to minutes, not hours.
 """
 
 from __future__ import annotations
 
 import argparse
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
@@ -21,10 +30,25 @@ import numpy as np
 from mintime.errors import UserError
 
 EVALUATION_COLUMNS = ("snapshot_step", "episode", "steps_to_goal", "steps_on_goal")
+EVAL_COLUMNS = ("step", "formulation", "return_mean", "return_ci_low", "return_ci_high",
+                "steps_to_goal_mean", "steps_on_goal_mean", "episodes", "reached")
+SCORED_FORMULATIONS = ("guiding", "contact", "min-time")
+#: The cross-formulation evaluation's protocol (issue 5): guiding and contact returns over
+#: 1000 steps (Table 1's episode length); the minimum-time task with these when the run has no
+#: time limit of its own (the paper's simulation code's penalty), each episode cut at 5,000.
+FIXED_EPISODE_STEPS = 1000
+DEFAULT_TIME_LIMIT = 1000
+DEFAULT_RESET_PENALTY = 20
+MIN_TIME_STEP_CAP = 5000
 
 
 class Policy(Protocol):
     def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray: ...
+
+
+def episode_seeds(seed: int, episodes: int) -> list[int]:
+    """The env seed of each evaluation episode."""
+    return [int(s) for s in np.random.SeedSequence(seed).generate_state(episodes)]
 
 
 def goal_metrics(in_goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -36,91 +60,290 @@ def goal_metrics(in_goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.where(reached, first, np.nan), in_goal.sum(axis=1)
 
 
+def fixed_length_rollout(policy: Policy, batch: Any, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """Every lane of `batch` from a new episode for `steps` steps: the goal test and the goal
+    distance at every step, (lanes, steps) each."""
+    lanes = np.arange(batch.n)
+    obs = batch.reset(lanes, keep_goal=False)
+    flags = np.zeros((batch.n, steps), dtype=bool)
+    distances = np.zeros((batch.n, steps))
+    for t in range(steps):
+        obs, flags[:, t], distances[:, t] = batch.step(policy.act(obs, deterministic=True),
+                                                       lanes)
+    return flags, distances
+
+
 def goal_flags(policy: Policy, env_id: str, env_options: dict[str, Any], episodes: int,
-               episode_steps: int, seed: int = 0) -> np.ndarray:
+               episode_steps: int, seed: int = 0, threads: int = 1) -> np.ndarray:
     """Run `episodes` fixed-length episodes side by side; the goal test at every step."""
+    from mintime.envs.batched import make_batch
+
+    batch = make_batch(env_id, env_options, episode_seeds(seed, episodes), threads)
+    try:
+        return fixed_length_rollout(policy, batch, episode_steps)[0]
+    finally:
+        batch.close()
+
+
+@dataclass
+class MinimumTimeEpisodes:
+    """Task episodes of the minimum-time formulation, one per lane (arrays over lanes)."""
+
+    returns: np.ndarray
+    env_steps: np.ndarray
+    timeouts: np.ndarray
+    reached: np.ndarray  # the goal before the cap
+
+
+def minimum_time_rollout(policy: Policy, batch: Any, time_limit: int, reset_penalty: int,
+                         cap: int = MIN_TIME_STEP_CAP) -> MinimumTimeEpisodes:
+    """One minimum-time task episode per lane, as `mintime.formulations.MinimumTime` runs it:
+    -1 per step, a goal-keeping reset and `reset_penalty` steps charged at each timeout, the
+    end at the goal; or the cap, `cap` env steps, after which the episode counts as failed
+    with the return it had."""
+    n = batch.n
+    obs = batch.reset(np.arange(n), keep_goal=False)
+    env_steps, sub_steps, timeouts = (np.zeros(n, dtype=np.int64) for _ in range(3))
+    reached = np.zeros(n, dtype=bool)
+    live = np.arange(n)
+    while live.size:
+        obs[live], hit, _ = batch.step(policy.act(obs[live], deterministic=True), live)
+        env_steps[live] += 1
+        sub_steps[live] += 1
+        reached[live] = hit
+        timed_out = ~hit & (sub_steps[live] >= time_limit)
+        timeouts[live[timed_out]] += 1
+        over = env_steps[live] >= cap
+        restart = live[timed_out & ~over]
+        if restart.size:
+            obs[restart] = batch.reset(restart, keep_goal=True)
+            sub_steps[restart] = 0
+        live = live[~hit & ~over]
+    returns = -(env_steps + reset_penalty * timeouts).astype(np.float64)
+    return MinimumTimeEpisodes(returns, env_steps, timeouts, reached)
+
+
+@dataclass
+class Score:
+    """A policy's episodes on one formulation of its task."""
+
+    formulation: str
+    returns: np.ndarray
+    steps_to_goal: np.ndarray  # NaN where an episode never reached the goal
+    steps_on_goal: np.ndarray | None  # None for min-time: its episode ends at the goal
+
+    def row(self, step: int) -> dict[str, Any]:
+        from mintime.stats import mean_ci95
+
+        mean, low, high = mean_ci95(self.returns)
+        reached = ~np.isnan(self.steps_to_goal)
+        return {
+            "step": step, "formulation": self.formulation, "return_mean": float(mean),
+            "return_ci_low": _finite_or_none(low), "return_ci_high": _finite_or_none(high),
+            "steps_to_goal_mean": (float(self.steps_to_goal[reached].mean())
+                                   if reached.any() else None),
+            "steps_on_goal_mean": (None if self.steps_on_goal is None
+                                   else float(self.steps_on_goal.mean())),
+            "episodes": len(self.returns), "reached": int(reached.sum()),
+        }
+
+
+def scoring_options(env_id: str, formulation: str, run_env_kwargs: dict[str, Any]
+                    ) -> dict[str, Any]:
+    """The env options of `formulation`'s task: its defaults, then the run's env options."""
     from mintime.envs.registry import get_spec
 
-    spec = get_spec(env_id)
-    seeds = np.random.SeedSequence(seed).generate_state(episodes)
-    envs = [spec.factory(seed=int(s), **env_options) for s in seeds]
-    obs = np.stack([env.reset()[0] for env in envs])
-    flags = np.zeros((episodes, episode_steps), dtype=bool)
-    for t in range(episode_steps):
-        actions = policy.act(obs, deterministic=True)
-        for i, env in enumerate(envs):
-            obs[i], _, _, _, info = env.step(actions[i])
-            flags[i, t] = info["goal_reached"]
-    return flags
+    options = {**get_spec(env_id).defaults_for(formulation), **run_env_kwargs}
+    options.pop("render_mode", None)
+    return options
+
+
+def cross_evaluate(policy: Policy, env_id: str, env_kwargs: dict[str, Any], episodes: int,
+                   seed: int, formulations: tuple[str, ...] = SCORED_FORMULATIONS,
+                   time_limit: int = DEFAULT_TIME_LIMIT,
+                   reset_penalty: int = DEFAULT_RESET_PENALTY, threads: int = 1) -> list[Score]:
+    """Score the deterministic policy on each formulation of the task, over the same
+    `episodes` episode seeds. Guiding and contact share a rollout when their env options
+    agree (their rewards are functions of the same goal test and distance)."""
+    from mintime.envs.batched import make_batch
+    from mintime.formulations import FORMULATIONS
+
+    seeds = episode_seeds(seed, episodes)
+    scores: dict[str, Score] = {}
+    rollouts: list[tuple[dict[str, Any], tuple[np.ndarray, np.ndarray]]] = []
+    for name in formulations:
+        options = scoring_options(env_id, name, env_kwargs)
+        batch = None
+        try:
+            if name == "min-time":
+                batch = make_batch(env_id, options, seeds, threads)
+                m = minimum_time_rollout(policy, batch, time_limit, reset_penalty)
+                to_goal = np.where(m.reached, m.env_steps, np.nan)
+                scores[name] = Score(name, m.returns, to_goal, None)
+                continue
+            done = [r for o, r in rollouts if o == options]
+            if done:
+                flags, distances = done[0]
+            else:
+                batch = make_batch(env_id, options, seeds, threads)
+                flags, distances = fixed_length_rollout(policy, batch, FIXED_EPISODE_STEPS)
+                rollouts.append((options, (flags, distances)))
+        finally:
+            if batch is not None:
+                batch.close()
+        rewards = FORMULATIONS[name].reward({"goal_reached": flags, "goal_distance": distances})
+        to_goal, on_goal = goal_metrics(flags)
+        scores[name] = Score(name, rewards.sum(axis=1), to_goal, on_goal)
+    return [scores[name] for name in formulations]
+
+
+def run_limits(config: Any) -> dict[str, int]:
+    """The minimum-time scoring's time limit and reset penalty for a run: its own when it is
+    a minimum-time run, else the defaults."""
+    if config.formulation == "min-time" and isinstance(config.time_limit, int):
+        return {"time_limit": config.time_limit, "reset_penalty": config.reset_penalty}
+    return {"time_limit": DEFAULT_TIME_LIMIT, "reset_penalty": DEFAULT_RESET_PENALTY}
 
 
 def evaluation_env_options(env_id: str, run_env_kwargs: dict[str, Any],
                            extra: dict[str, Any]) -> dict[str, Any]:
     """The in-target goal test (contact formulation's defaults) plus the run's options."""
-    from mintime.envs.registry import get_spec
+    return {**scoring_options(env_id, "contact", run_env_kwargs), **extra}
 
-    options = {**get_spec(env_id).defaults_for("contact"), **run_env_kwargs, **extra}
-    options.pop("render_mode", None)
-    return options
+
+def _finite_or_none(value: Any) -> float | None:
+    return float(value) if np.isfinite(value) else None
 
 
 # -- the command ------------------------------------------------------------------------------
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("run_dir", help="a training run directory")
     parser.add_argument("--snapshot", default="latest", help="latest or a step in snapshots/")
-    parser.add_argument("--episodes", default="500")
-    parser.add_argument("--episode-steps", default="5000")
+    parser.add_argument("--all-snapshots", action="store_true",
+                        help="every snapshot in snapshots/ instead of one")
+    parser.add_argument("--formulation", choices=(*SCORED_FORMULATIONS, "all"),
+                        help="score returns on this formulation's task (or all three) into "
+                        "eval.csv, instead of steps to goal / on goal into evaluation.csv")
+    parser.add_argument("--episodes", help="episodes per policy (default: 500; with "
+                        "--formulation, 10 as --eval-episodes)")
+    parser.add_argument("--episode-steps", default="5000",
+                        help="steps per episode for steps to goal / on goal")
     parser.add_argument("--seed", default="0")
+    parser.add_argument("--threads", default=None,
+                        help="physics threads (default: all cores)")
     parser.add_argument("--env-kwargs", nargs="*", default=[], metavar="KEY:VALUE")
 
 
 def command(args: argparse.Namespace) -> int:
-    import torch
+    import os
 
-    from mintime.agents.sac import SAC
     from mintime.config import parse_env_kwargs
-    from mintime.rundir import RunDir, atomic_write_text
-    from mintime.stats import mean_ci95
+    from mintime.rundir import RunDir
 
-    episodes = _positive_int("--episodes", args.episodes)
+    scoring = args.formulation is not None
+    episodes = _positive_int("--episodes", args.episodes or ("10" if scoring else "500"))
     episode_steps = _positive_int("--episode-steps", args.episode_steps)
     seed = _positive_int("--seed", args.seed, allow_zero=True)
+    threads = (_positive_int("--threads", args.threads) if args.threads
+               else os.cpu_count() or 1)
+    extra = parse_env_kwargs(args.env_kwargs)
     run = RunDir.open(args.run_dir)
     config = run.config()
     steps = run.snapshot_steps()
     if not steps:
         raise UserError(f"{run.snapshots} holds no snapshots")
-    step = steps[-1] if args.snapshot == "latest" else _positive_int("--snapshot", args.snapshot)
-    if step not in steps:
-        raise UserError(f"no snapshot at step {step} in {run.snapshots}; have {steps}")
-    path = run.snapshots / f"step_{step}.pt"
+    if args.all_snapshots:
+        chosen = steps
+    else:
+        step = steps[-1] if args.snapshot == "latest" else _positive_int("--snapshot",
+                                                                         args.snapshot)
+        if step not in steps:
+            raise UserError(f"no snapshot at step {step} in {run.snapshots}; have {steps}")
+        chosen = [step]
+    if scoring:
+        if config.eval_every and not (run.path / "summary.json").is_file():
+            raise UserError(f"{run.path} is still training with --eval-every (or was stopped): "
+                            "it writes eval.csv itself; evaluate it once it is done")
+        names = SCORED_FORMULATIONS if args.formulation == "all" else (args.formulation,)
+        return _score_snapshots(run, config, chosen, names, episodes, seed, threads, extra)
+    return _steps_to_goal(run, config, chosen, episodes, episode_steps, seed, threads, extra)
+
+
+def load_policy(path: Path) -> Any:
+    """The policy of a snapshot file, as a SAC agent that can act."""
+    import torch
+
+    from mintime.agents.sac import SAC
+
     try:
         state = torch.load(path, map_location="cpu", weights_only=False)
-        agent = SAC.from_policy_state_dict(state["policy"])
-    except (OSError, RuntimeError, KeyError, EOFError) as error:
+        return SAC.from_policy_state_dict(state["policy"])
+    except (OSError, RuntimeError, KeyError, EOFError, TypeError) as error:
         raise UserError(f"{path}: not a readable snapshot ({error})") from None
-    options = evaluation_env_options(config.env, config.env_kwargs,
-                                     parse_env_kwargs(args.env_kwargs))
-    flags = goal_flags(agent, config.env, options, episodes, episode_steps, seed)
-    to_goal, on_goal = goal_metrics(flags)
 
+
+def _steps_to_goal(run: Any, config: Any, chosen: list[int], episodes: int, episode_steps: int,
+                   seed: int, threads: int, extra: dict[str, Any]) -> int:
+    from mintime.rundir import atomic_write_text
+    from mintime.stats import mean_ci95
+
+    options = evaluation_env_options(config.env, config.env_kwargs, extra)
     lines = [",".join(EVALUATION_COLUMNS)]
-    for i, (a, b) in enumerate(zip(to_goal, on_goal, strict=True)):
-        lines.append(f"{step},{i},{'' if np.isnan(a) else int(a)},{int(b)}")
+    print(f"{config.env} ({config.formulation}): {episodes} episodes x {episode_steps:,} "
+          f"steps per snapshot, deterministic policy, seed {seed}")
+    for step in chosen:
+        policy = load_policy(run.snapshots / f"step_{step}.pt")
+        flags = goal_flags(policy, config.env, options, episodes, episode_steps, seed, threads)
+        to_goal, on_goal = goal_metrics(flags)
+        for i, (a, b) in enumerate(zip(to_goal, on_goal, strict=True)):
+            lines.append(f"{step},{i},{'' if np.isnan(a) else int(a)},{int(b)}")
+        reached = ~np.isnan(to_goal)
+        print(f" snapshot step {step:,}")
+        if reached.any():
+            m, lo, hi = mean_ci95(to_goal[reached])
+            print(f"  steps to goal  {m:9.1f}  95% CI [{lo:.1f}, {hi:.1f}]  "
+                  f"(episodes that reached the goal: {reached.sum()} of {episodes})")
+        else:
+            print(f"  steps to goal  -  (no episode reached the goal: 0 of {episodes})")
+        m, lo, hi = mean_ci95(on_goal.astype(float))
+        print(f"  steps on goal  {m:9.1f}  95% CI [{lo:.1f}, {hi:.1f}]")
     atomic_write_text(run.path / "evaluation.csv", "\n".join(lines) + "\n")
-
-    reached = ~np.isnan(to_goal)
-    print(f"{config.env} ({config.formulation}) snapshot step {step:,}: {episodes} episodes x "
-          f"{episode_steps:,} steps, deterministic policy, seed {seed}")
-    if reached.any():
-        m, lo, hi = mean_ci95(to_goal[reached])
-        print(f"  steps to goal  {m:9.1f}  95% CI [{lo:.1f}, {hi:.1f}]  "
-              f"(episodes that reached the goal: {reached.sum()} of {episodes})")
-    else:
-        print(f"  steps to goal  -  (no episode reached the goal: 0 of {episodes})")
-    m, lo, hi = mean_ci95(on_goal.astype(float))
-    print(f"  steps on goal  {m:9.1f}  95% CI [{lo:.1f}, {hi:.1f}]")
     print(f"wrote {run.path / 'evaluation.csv'}")
+    return 0
+
+
+def _score_snapshots(run: Any, config: Any, chosen: list[int], names: tuple[str, ...],
+                     episodes: int, seed: int, threads: int, extra: dict[str, Any]) -> int:
+    """Cross-formulation scores of each chosen snapshot into eval.csv: rows of the same step
+    and formulation are replaced, the others kept."""
+    from mintime.rundir import read_csv, write_csv
+
+    path = run.path / "eval.csv"
+    kept = read_csv(path) if path.is_file() else []
+    if kept and tuple(kept[0]) != EVAL_COLUMNS:
+        raise UserError(f"{path}: its columns are not {','.join(EVAL_COLUMNS)}")
+    limits = run_limits(config)
+    print(f"{config.env} ({config.formulation}): {episodes} episodes per snapshot and "
+          f"formulation, deterministic policy, seed {seed}; min-time scored with time limit "
+          f"{limits['time_limit']}, reset penalty {limits['reset_penalty']}, "
+          f"cut at {MIN_TIME_STEP_CAP:,} steps")
+    print(f"  {'step':>9}  {'formulation':<11} {'return':>10}  95% CI")
+    new = []
+    for step in chosen:
+        policy = load_policy(run.snapshots / f"step_{step}.pt")
+        for score in cross_evaluate(policy, config.env, {**config.env_kwargs, **extra},
+                                    episodes, seed, names, threads=threads, **limits):
+            row = score.row(step)
+            new.append(row)
+            lo, hi = row["return_ci_low"], row["return_ci_high"]
+            ci = "-" if lo is None else f"[{lo:.1f}, {hi:.1f}]"
+            print(f"  {step:>9,}  {score.formulation:<11} {row['return_mean']:>10.1f}  {ci}")
+    replaced = {(str(r["step"]), r["formulation"]) for r in new}
+    rows = [r for r in kept if (r["step"], r["formulation"]) not in replaced] + new
+    order = {name: i for i, name in enumerate(SCORED_FORMULATIONS)}
+    rows.sort(key=lambda r: (int(r["step"]), order.get(r["formulation"], len(order))))
+    write_csv(path, EVAL_COLUMNS, rows)
+    print(f"wrote {path}")
     return 0
 
 

@@ -165,7 +165,10 @@ class _FixedLength(Formulation):
         self.episode_length = _integer_at_least("episode_length", episode_length, 1)
         self._reset_counters()
 
-    def reward(self, info: dict[str, Any]) -> float:
+    @staticmethod
+    def reward(info: dict[str, Any]) -> Any:
+        """The reward of a step from its info; also elementwise over arrays of infos' values
+        (the evaluation scores many episodes at once with it)."""
         raise NotImplementedError
 
     def _reset_counters(self) -> None:
@@ -183,7 +186,7 @@ class _FixedLength(Formulation):
     def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
         obs, _, _, _, info = self.env.step(action)
         self._steps += 1
-        reward = self.reward(info)
+        reward = float(self.reward(info))
         self._return += reward
         if info["goal_reached"]:
             self._steps_on_goal += 1
@@ -219,8 +222,9 @@ class GuidingReward(_FixedLength):
 
     name = "guiding"
 
-    def reward(self, info: dict[str, Any]) -> float:
-        return 1.0 if info["goal_reached"] else -float(info["goal_distance"])
+    @staticmethod
+    def reward(info: dict[str, Any]) -> Any:
+        return np.where(info["goal_reached"], 1.0, -np.asarray(info["goal_distance"], float))
 
 
 class ContactReward(_FixedLength):
@@ -228,8 +232,9 @@ class ContactReward(_FixedLength):
 
     name = "contact"
 
-    def reward(self, info: dict[str, Any]) -> float:
-        return 1.0 if info["goal_reached"] else 0.0
+    @staticmethod
+    def reward(info: dict[str, Any]) -> Any:
+        return np.where(info["goal_reached"], 1.0, 0.0)
 
 
 #: Formulations by their name in `mintime.make` and the CLI.

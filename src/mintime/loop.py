@@ -31,6 +31,7 @@ import mintime
 from mintime.agents.sac import SAC
 from mintime.config import TrainConfig
 from mintime.errors import UserError
+from mintime.evaluate import EVAL_COLUMNS, cross_evaluate, run_limits
 from mintime.plots import learning_curve
 from mintime.progress import ProgressBar
 from mintime.replay import ReplayBuffer
@@ -67,9 +68,11 @@ def resolve_device(name: str) -> torch.device:
 
 
 def seeds(seed: int) -> dict[str, int]:
-    """Independent seeds for the env, the agent and the replay buffer, from the run's one."""
-    env, agent, buffer = np.random.SeedSequence(seed).generate_state(3)
-    return {"env": int(env), "agent": int(agent), "buffer": int(buffer)}
+    """Independent seeds for the env, the agent, the replay buffer and the evaluation
+    episodes, from the run's one."""
+    env, agent, buffer, evaluation = np.random.SeedSequence(seed).generate_state(4)
+    return {"env": int(env), "agent": int(agent), "buffer": int(buffer),
+            "eval": int(evaluation)}
 
 
 class Trainer:
@@ -112,7 +115,8 @@ class Trainer:
             "metric_sum": self._metric_sum.cpu(),
             "metric_count": self._metric_count,
             "torch_rng": torch.get_rng_state(),
-            "logs": {"episodes": self.episodes_log.offset(), "metrics": self.metrics_log.offset()},
+            "logs": {"episodes": self.episodes_log.offset(), "metrics": self.metrics_log.offset(),
+                     **({"eval": self.eval_log.offset()} if self.eval_log else {})},
         }
 
     def _restore(self, state: dict[str, Any]) -> None:
@@ -134,6 +138,8 @@ class Trainer:
 
         self.episodes_log = self.run.csv("episodes.csv", EPISODE_COLUMNS, cut("episodes"))
         self.metrics_log = self.run.csv("metrics.csv", METRIC_COLUMNS, cut("metrics"))
+        self.eval_log = (self.run.csv("eval.csv", EVAL_COLUMNS, cut("eval"))
+                         if self.config.eval_every else None)
         from torch.utils.tensorboard import SummaryWriter
 
         self.tensorboard = SummaryWriter(
@@ -150,7 +156,7 @@ class Trainer:
             self.obs, _ = self.env.reset()
         config, c = self.config, self.counters
         every = {"checkpoint": config.checkpoint_every, "save": config.save_every,
-                 "log": config.log_every}
+                 "log": config.log_every, "eval": config.eval_every or config.steps + 1}
         due = {name: (c.step // n + 1) * n for name, n in every.items()}
         self._session_start = (time.perf_counter(), c.env_steps, c.updates)
         self._wall_start = time.perf_counter() - c.wall_time
@@ -162,6 +168,9 @@ class Trainer:
                 if c.step >= due["log"]:
                     self._log_metrics()
                     due["log"] = (c.step // every["log"] + 1) * every["log"]
+                if c.step >= due["eval"] and config.eval_every:
+                    self._evaluate()
+                    due["eval"] = (c.step // every["eval"] + 1) * every["eval"]
                 if c.step >= due["save"]:
                     self._save_snapshot()
                     due["save"] = (c.step // every["save"] + 1) * every["save"]
@@ -287,6 +296,19 @@ class Trainer:
             if key not in ("step", "wall_time") and value is not None:
                 self.tensorboard.add_scalar(f"train/{key}", value, c.step)
 
+    def _evaluate(self) -> None:
+        """Score the current policy on every formulation of the task (`eval.csv`). Acting
+        deterministically draws no random numbers, so training goes on exactly as without."""
+        config, step = self.config, self.counters.step
+        scores = cross_evaluate(self.agent, config.env, config.env_kwargs,
+                                config.eval_episodes, seeds(config.seed)["eval"],
+                                threads=config.threads or 1, **run_limits(config))
+        for score in scores:
+            row = score.row(step)
+            self.eval_log.write(row)
+            self.tensorboard.add_scalar(f"eval/{score.formulation}_return", row["return_mean"],
+                                        step)
+
     def _save_snapshot(self) -> None:
         c = self.counters
         self.run.save_snapshot(c.step, {"env_steps": c.env_steps,
@@ -301,6 +323,8 @@ class Trainer:
     def _close_logs(self) -> None:
         self.episodes_log.close()
         self.metrics_log.close()
+        if self.eval_log:
+            self.eval_log.close()
         self.tensorboard.close()
 
     def summary(self) -> dict[str, Any]:

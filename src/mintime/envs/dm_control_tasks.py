@@ -189,6 +189,9 @@ class ReacherEnv(DMControlGoalEnv):
     def _get_goal(self) -> np.ndarray:
         return self._geom_pos[self._target, :2].copy()
 
+    def batch_view(self, batch: Any) -> _ReacherBatchView:
+        return _ReacherBatchView(self, batch)
+
     def _set_goal(self, goal: np.ndarray) -> None:
         self._geom_pos[self._target, :2] = goal
 
@@ -233,5 +236,79 @@ class BallInCupEnv(DMControlGoalEnv):
     def _get_goal(self) -> np.ndarray:
         return np.zeros(0)
 
+    def batch_view(self, batch: Any) -> _BallInCupBatchView:
+        return _BallInCupBatchView(self, batch)
+
     def _set_goal(self, goal: np.ndarray) -> None:
         pass
+
+
+# -- the same quantities over a mujoco.batch.Batch (mintime.envs.batched) ----------------------
+def _row_norms(d: np.ndarray) -> np.ndarray:
+    """np.linalg.norm of each row, bit for bit: the 1-D norm is sqrt(dot(x, x)) on BLAS, which
+    rounds differently from an elementwise sum of squares; a batched matmul rounds as it does."""
+    return np.sqrt(np.matmul(d[:, None, :], d[:, :, None])[:, 0, 0])
+
+
+class _ReacherBatchView:
+    """ReacherEnv's observation, goal distance and goal test for many simulations at once."""
+
+    def __init__(self, env: ReacherEnv, batch: Any) -> None:
+        self._target, self._finger = env._target, env._finger
+        self._radii = env._geom_size[env._target, 0] + env._geom_size[env._finger, 0]
+        self._tolerance = env.velocity_tolerance
+        self._goal_pos = batch.expand("geom_pos")
+        self._qpos, self._qvel = batch.bind("qpos"), batch.bind("qvel")
+        self._geom_xpos = batch.bind("geom_xpos")
+
+    def set_goal(self, sim: int, goal: np.ndarray) -> None:
+        self._goal_pos[sim, self._target, :2] = goal
+
+    def _finger_to_target(self, ids: np.ndarray) -> np.ndarray:
+        xpos = self._geom_xpos[ids]
+        return xpos[:, self._target, :2] - xpos[:, self._finger, :2]
+
+    def observation(self, ids: np.ndarray) -> np.ndarray:
+        obs = np.empty((len(ids), 6), dtype=np.float32)
+        obs[:, 0:2] = self._qpos[ids]
+        obs[:, 2:4] = self._finger_to_target(ids)
+        obs[:, 4:6] = self._qvel[ids]
+        return obs
+
+    def goal_distance(self, ids: np.ndarray) -> np.ndarray:
+        return _row_norms(self._finger_to_target(ids))
+
+    def goal_reached(self, ids: np.ndarray) -> np.ndarray:
+        reached = self.goal_distance(ids) <= self._radii
+        if self._tolerance is not None:
+            reached &= np.all(np.abs(self._qvel[ids]) <= self._tolerance, axis=1)
+        return reached
+
+
+class _BallInCupBatchView:
+    """BallInCupEnv's observation, goal distance and goal test for many simulations at once."""
+
+    def __init__(self, env: BallInCupEnv, batch: Any) -> None:
+        self._target, self._ball = env._target, env._ball
+        self._inner_half_size = env._inner_half_size
+        self._qpos, self._qvel = batch.bind("qpos"), batch.bind("qvel")
+        self._site_xpos, self._xpos = batch.bind("site_xpos"), batch.bind("xpos")
+
+    def set_goal(self, sim: int, goal: np.ndarray) -> None:
+        del sim, goal  # the goal moves with the cup
+
+    def _ball_to_target(self, ids: np.ndarray) -> np.ndarray:
+        return (self._site_xpos[ids][:, self._target][:, [0, 2]]
+                - self._xpos[ids][:, self._ball][:, [0, 2]])
+
+    def observation(self, ids: np.ndarray) -> np.ndarray:
+        obs = np.empty((len(ids), 8), dtype=np.float32)
+        obs[:, 0:4] = self._qpos[ids]
+        obs[:, 4:8] = self._qvel[ids]
+        return obs
+
+    def goal_distance(self, ids: np.ndarray) -> np.ndarray:
+        return _row_norms(self._ball_to_target(ids))
+
+    def goal_reached(self, ids: np.ndarray) -> np.ndarray:
+        return np.all(np.abs(self._ball_to_target(ids)) < self._inner_half_size, axis=1)
