@@ -558,7 +558,8 @@ def hits_histogram(hits_csvs: Sequence[Path], out_png: Path,
             rows.append(_row(env, t, sample.size, mean, low, high))
 
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(max(7.0, 0.6 * len(limits) * len(envs) + 2), 4.5), dpi=100)
+    width_in = min(12.0, max(7.0, 0.4 * len(limits) * len(envs) + 2.0))
+    fig, ax = plt.subplots(figsize=(width_in, 4.5), dpi=100)
     width = 0.8 / len(envs)
     for k, env in enumerate(envs):
         position = {t: i for i, t in enumerate(limits)}

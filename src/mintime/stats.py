@@ -74,8 +74,9 @@ def bootstrap_ci(
         low[constant] = high[constant] = mean[constant]
         spread = finite & ~constant
         if spread.any():
+            # C order: SciPy's resamples depend on the memory layout, the interval must not.
             low[spread], high[spread] = _scipy_interval(
-                flat[:, spread], confidence, method, n_resamples, seed)
+                np.ascontiguousarray(flat[:, spread]), confidence, method, n_resamples, seed)
     return mean.reshape(shape), low.reshape(shape), high.reshape(shape)
 
 
