@@ -14,6 +14,7 @@ from mintime import hits, plots
 from mintime.cli import main
 from mintime.config import TrainConfig, dump_config
 from mintime.errors import UserError
+from mintime.evaluate import EVAL_COLUMNS, SCORED_FORMULATIONS
 from mintime.stats import bootstrap_ci
 
 EPISODE_HEADER = "step,env_steps,episode,return,length,timeouts,wall_time,steps_to_goal," \
@@ -36,9 +37,12 @@ def make_run(path: Path, episodes: list[tuple[int, float]] | None = None, **conf
 
 def write_eval_csv(run: Path, rows: list[tuple[int, str, float]]) -> None:
     """eval.csv in the cross-formulation evaluation's format: (step, formulation, return)."""
-    lines = [",".join(plots.EVAL_CSV_COLUMNS)]
+    lines = [",".join(EVAL_COLUMNS)]
     for step, formulation, ret in rows:
-        lines.append(f"{step},{formulation},{ret},{ret - 1},{ret + 1},50.0,3.0,10")
+        cells = {"step": step, "formulation": formulation, "return_mean": ret,
+                 "return_ci_low": ret - 1, "return_ci_high": ret + 1, "steps_to_goal_mean": 50.0,
+                 "steps_on_goal_mean": 3.0, "episodes": 10, "reached": 8}
+        lines.append(",".join(str(cells[c]) for c in EVAL_COLUMNS))
     (run / "eval.csv").write_text("\n".join(lines) + "\n")
 
 
@@ -432,6 +436,8 @@ def test_plot_y_columns_are_episode_columns():
 
     assert set(plots.EPISODE_Y) <= set(EPISODE_COLUMNS)
     assert plots.EVAL_Y == ("eval-guiding", "eval-contact", "eval-min-time")
+    assert plots.EVAL_FORMULATIONS == SCORED_FORMULATIONS
+    assert set(plots.EVAL_CSV_COLUMNS) <= set(EVAL_COLUMNS)
 
 
 def test_legend_says_n_and_the_interval(sweep, tmp_path, monkeypatch):

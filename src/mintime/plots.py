@@ -54,9 +54,9 @@ EVAL_Y = tuple(f"eval-{f}" for f in EVAL_FORMULATIONS)
 Y_VALUES = EPISODE_Y + EVAL_Y
 KINDS = ("curve", "evaluation", "hits")
 CSV_COLUMNS = ("group", "x", "n", "mean", "ci_low", "ci_high")
-#: `eval.csv`: one row per evaluation step and scored formulation.
-EVAL_CSV_COLUMNS = ("step", "formulation", "return_mean", "return_ci_low", "return_ci_high",
-                    "steps_to_goal_mean", "steps_on_goal_mean", "episodes")
+#: The columns of `eval.csv` (one row per evaluation step and scored formulation, written by
+#: training with --eval-every and by `mintime evaluate --formulation`) the eval curves read.
+EVAL_CSV_COLUMNS = ("step", "formulation", "return_mean")
 FIGURE_SUFFIXES = (".png", ".pdf", ".svg")
 
 _Y_LABELS = {
@@ -120,9 +120,10 @@ def find_runs(dirs: Iterable[str | Path]) -> list[Path]:
     sorted by path within one argument, each run once. Raises UserError for a path that is
     not a directory, or when no run directory is found at all.
     """
+    dirs = [Path(d) for d in dirs]
     found: list[Path] = []
     seen: set[Path] = set()
-    for top in map(Path, dirs):
+    for top in dirs:
         if not top.is_dir():
             raise UserError(f"{top} is not a directory")
         runs = []
@@ -493,8 +494,9 @@ def evaluation_bars(run_dirs: Sequence[Path], group: str, out_png: Path,
 def find_hits_csvs(paths: Iterable[str | Path]) -> list[Path]:
     """`hits.csv` files: each path itself if it is a file, else every one under it (a `mintime
     hits --out` folder, a run's `hits/`, a folder of them). UserError if none is found."""
+    paths = [Path(p) for p in paths]
     found: list[Path] = []
-    for path in map(Path, paths):
+    for path in paths:
         if path.is_file():
             found.append(path)
         elif path.is_dir():
