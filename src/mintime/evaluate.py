@@ -230,12 +230,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="steps per episode for steps to goal / on goal")
     parser.add_argument("--seed", default="0")
     parser.add_argument("--threads", default=None,
-                        help="physics threads (default: all cores)")
+                        help="physics threads (default: all cores; the actor uses one, its "
+                        "products are too small to gain from more)")
     parser.add_argument("--env-kwargs", nargs="*", default=[], metavar="KEY:VALUE")
 
 
 def command(args: argparse.Namespace) -> int:
     import os
+
+    import torch
 
     from mintime.config import parse_env_kwargs
     from mintime.rundir import RunDir
@@ -247,6 +250,8 @@ def command(args: argparse.Namespace) -> int:
     threads = (_positive_int("--threads", args.threads) if args.threads
                else os.cpu_count() or 1)
     extra = parse_env_kwargs(args.env_kwargs)
+    torch.set_num_threads(1)
+    torch.set_flush_denormal(True)
     run = RunDir.open(args.run_dir)
     config = run.config()
     steps = run.snapshot_steps()
