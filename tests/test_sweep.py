@@ -1,0 +1,314 @@
+"""`mintime sweep`: expansion and validation, a local sweep, resume after SIGINT, a failed run
+among good ones, and a Ray sweep. The sweeps train for real, tiny runs on dot-reacher."""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from mintime.cli import main
+from mintime.config import TrainConfig, dump_config, load_config
+from mintime.errors import UserError
+from mintime.sweep import expand, load_sweep, read_index, run_sweep
+
+# Tiny runs: a few hundred steps, small networks, a large goal region (many task episodes).
+BASE = {"env": "dot-reacher-easy", "env_kwargs": {"pos_tolerance": 0.5, "vel_tolerance": 0.3},
+        "steps": 300, "warmup": 100, "batch_size": 32, "hidden": [16, 16], "time_limit": 20,
+        "episode_length": 100}
+
+
+def write_spec(path: Path, grid: dict, **base) -> Path:
+    path.write_text(yaml.safe_dump({"base": {**BASE, **base}, "grid": grid}, sort_keys=False))
+    return path
+
+
+def sweep(*args: str) -> int:
+    return main(["sweep", *args])
+
+
+def tree_digest(folder: Path) -> dict[str, str]:
+    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def statuses(out: Path) -> dict[str, str]:
+    return {row["name"]: row["status"] for row in read_index(out)}
+
+
+def read_rows(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _spawn_sweep(*args: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "mintime", "sweep", *args, "--quiet"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _wait_for(predicate, process: subprocess.Popen, timeout: float = 120.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        assert process.poll() is None, "the sweep ended first: " + process.stderr.read()
+        assert time.monotonic() < deadline, "timed out waiting"
+        time.sleep(0.02)
+
+
+# -- expansion ----------------------------------------------------------------------------
+def test_grid_expands_to_the_product_in_grid_order():
+    runs = expand({"base": {"env": "reacher-easy", "steps": 100000, "time_limit": 1000},
+                   "grid": {"formulation": ["min-time", "guiding", "contact"],
+                            "seed": [0, 1, 2]}})
+    assert [r.name for r in runs] == [f"formulation={f},seed={s}"
+                                      for f in ("min-time", "guiding", "contact")
+                                      for s in (0, 1, 2)]
+    assert [(r.config.formulation, r.config.seed) for r in runs][:4] == [
+        ("min-time", 0), ("min-time", 1), ("min-time", 2), ("guiding", 0)]
+    assert all(r.config.steps == 100000 and r.config.env == "reacher-easy" for r in runs)
+    assert runs[4].values == {"formulation": "guiding", "seed": 1}
+
+
+def test_values_a_formulation_ignores_make_one_run_not_several():
+    runs = expand({"base": {"time_limit": 50},
+                   "grid": {"formulation": ["min-time", "guiding"], "time_limit": [10, 20],
+                            "seed": [0, 1]}})
+    assert [r.name for r in runs] == [
+        "formulation=min-time,time_limit=10,seed=0", "formulation=min-time,time_limit=10,seed=1",
+        "formulation=min-time,time_limit=20,seed=0", "formulation=min-time,time_limit=20,seed=1",
+        "formulation=guiding,seed=0", "formulation=guiding,seed=1"]
+    guiding = [r.config for r in runs if r.config.formulation == "guiding"]
+    assert all(c.time_limit == 50 for c in guiding)  # the base's value, not a grid cell's
+    # episode_length belongs to guiding and contact only
+    runs = expand({"base": {}, "grid": {"formulation": ["min-time", "contact"],
+                                        "episode_length": [100, 200]}})
+    assert [r.name for r in runs] == ["formulation=min-time",
+                                      "formulation=contact,episode_length=100",
+                                      "formulation=contact,episode_length=200"]
+
+
+def test_run_names_come_from_the_checked_values_and_are_filesystem_safe():
+    # YAML reads 3e-4 as a string; the config reads it as 0.0003: one run.
+    runs = expand({"base": {}, "grid": {"actor_lr": ["3e-4", 0.0003, 0.001],
+                                        "hidden": [[64, 64]], "device": ["cuda:0"]}})
+    assert [r.name for r in runs] == ["actor_lr=0.0003,hidden=64-64,device=cuda_0",
+                                      "actor_lr=0.001,hidden=64-64,device=cuda_0"]
+    assert runs[0].config.hidden == (64, 64)
+    assert expand({"base": {"seed": 3}, "grid": {}})[0].name == "base"
+    for run in runs:
+        assert re.fullmatch(r"[A-Za-z0-9._+=,-]+", run.name)
+    with pytest.raises(UserError, match="both be named env=a_b"):
+        expand({"base": {}, "grid": {"env": ["a/b", "a_b"]}})
+
+
+def test_a_file_and_a_dict_give_the_same_runs(tmp_path):
+    grid = {"formulation": ["min-time", "guiding"], "seed": [0, 1]}
+    from_file = expand(load_sweep(write_spec(tmp_path / "s.yaml", grid)))
+    from_dict = expand({"base": BASE, "grid": grid})
+    assert [(r.name, r.config) for r in from_file] == [(r.name, r.config) for r in from_dict]
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("base: {steps: [unclosed\n", "not valid YAML at line 2"),
+        ("base: {stpes: 10}\n", "unknown config field(s) in base: stpes"),
+        ("grid: {sede: [0, 1]}\n", "unknown config field(s) in grid: sede"),
+        ("grid: {seed: []}\n", "grid.seed must be a non-empty list"),
+        ("grid: {seed: 3}\n", "grid.seed must be a non-empty list"),
+        ("base: [1, 2]\n", "base must be a mapping"),
+        ("grids: {seed: [0]}\n", "unknown key(s) grids"),
+        ("- 1\n", "expected a mapping with base and grid"),
+        ("grid: {seed: [0, x]}\n", "seed must be an integer, got 'x'"),
+        ("grid: {steps: [100, -5]}\n", "steps must be positive"),
+        ("grid: {env: [dot-reacher-easy, reacher-medium]}\n", "unknown env"),
+        ("grid: {formulation: [min-time, dense]}\n", "unknown formulation"),
+    ],
+)
+def test_bad_sweep_files_are_one_line_and_exit_2(tmp_path, capsys, text, message):
+    spec = tmp_path / "s.yaml"
+    spec.write_text(text)
+    out = tmp_path / "out"
+    assert sweep(str(spec), "--out", str(out)) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and message in err, err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--workers", "0"], "--workers must be a positive integer"),
+        (["--workers", "two"], "--workers must be a positive integer"),
+        (["--backend", "slurm"], "unknown backend 'slurm'"),
+        (["--address", "auto"], "--backend ray"),
+    ],
+)
+def test_bad_flags_are_one_line_and_exit_2(tmp_path, capsys, args, message):
+    spec = write_spec(tmp_path / "s.yaml", {"seed": [0]})
+    assert sweep(str(spec), "--out", str(tmp_path / "out"), *args) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and message in err, err
+    assert not (tmp_path / "out").exists()
+    assert sweep(str(tmp_path / "missing.yaml")) == 2
+    assert "sweep file not found" in capsys.readouterr().err
+
+
+# -- a local sweep ------------------------------------------------------------------------
+GRID = {"formulation": ["min-time", "guiding"], "time_limit": [20, 40]}
+
+
+@pytest.fixture(scope="module")
+def local_sweep(tmp_path_factory):
+    """Three runs (guiding ignores time_limit), two at a time, through the Python API."""
+    out = tmp_path_factory.mktemp("sweep") / "out"
+    result = run_sweep({"base": BASE, "grid": GRID}, out, workers=2, quiet=True)
+    return out, result
+
+
+def test_local_sweep_trains_every_run_into_a_normal_run_directory(local_sweep):
+    out, result = local_sweep
+    expected = expand({"base": BASE, "grid": GRID})
+    assert [r.name for r in result.runs] == [r.name for r in expected] == [
+        "formulation=min-time,time_limit=20", "formulation=min-time,time_limit=40",
+        "formulation=guiding"]
+    assert [r.status for r in result.runs] == ["done"] * 3 and result.exit_status() == 0
+    for run, want in zip(result.runs, expected, strict=True):
+        assert run.run_dir == out / "runs" / run.name
+        summary = json.loads((run.run_dir / "summary.json").read_text())
+        assert summary["step"] >= 300 and summary["formulation"] == want.config.formulation
+        assert load_config(run.run_dir / "config.yaml") == want.config  # threads left unset
+        # ...and the worker ran it with one torch thread, its output in logs/NAME.log
+        log = (out / "logs" / f"{run.name}.log").read_text()
+        assert "torch threads: 1" in log and "starting" in log
+    assert load_config(out / "runs" / "formulation=guiding" / "config.yaml").time_limit == 20
+    assert load_sweep(out / "sweep.yaml").grid == GRID
+    assert statuses(out) == {r.name: "done" for r in expected}
+    assert not list((out / "errors").iterdir())
+
+
+def test_rerun_of_a_finished_sweep_skips_every_run_untouched(local_sweep, capsys):
+    out, _ = local_sweep
+    before = tree_digest(out / "runs")
+    mtimes = {p: p.stat().st_mtime_ns for p in (out / "runs").glob("*/summary.json")}
+    spec = write_spec(out.parent / "same.yaml", GRID)
+    assert sweep(str(spec), "--out", str(out), "--quiet") == 0
+    assert "3 runs: 3 skipped" in capsys.readouterr().out
+    assert tree_digest(out / "runs") == before
+    assert {p: p.stat().st_mtime_ns for p in mtimes} == mtimes
+    assert set(statuses(out).values()) == {"skipped"}
+
+
+def test_a_different_spec_or_a_foreign_directory_is_refused(local_sweep, tmp_path, capsys):
+    out, _ = local_sweep
+    before = tree_digest(out)
+    other = write_spec(tmp_path / "other.yaml", {**GRID, "seed": [0, 1]})
+    assert sweep(str(other), "--out", str(out)) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "holds a different sweep" in err
+    assert tree_digest(out) == before
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("mine")
+    assert sweep(str(other), "--out", str(foreign)) == 2
+    assert "not a sweep directory" in capsys.readouterr().err
+    assert [p.name for p in foreign.iterdir()] == ["notes.txt"]
+
+
+# -- failures -----------------------------------------------------------------------------
+def test_a_failed_run_is_reported_and_the_others_finish(tmp_path, capsys):
+    # An absurd critic step size passes the config's checks and diverges at its first update.
+    spec = write_spec(tmp_path / "s.yaml", {"critic_lr": [1e30, 3e-4]})
+    out = tmp_path / "out"
+    assert sweep(str(spec), "--out", str(out), "--workers", "2", "--quiet") == 1
+    table = capsys.readouterr().out
+    bad, good = "critic_lr=1e+30", "critic_lr=0.0003"
+    assert re.search(rf"{re.escape(bad)}\s+failed .*non-finite", table)
+    assert re.search(rf"{re.escape(good)}\s+done", table)
+    assert statuses(out) == {bad: "failed", good: "done"}
+    assert "non-finite" in read_index(out)[0]["error"]
+    assert (out / "runs" / good / "summary.json").is_file()
+    assert not (out / "runs" / bad / "summary.json").exists()
+    assert "TrainingDiverged" in (out / "errors" / f"{bad}.txt").read_text()
+    assert not (out / "errors" / f"{good}.txt").exists()
+
+
+def test_a_run_directory_holding_another_run_fails_that_run_only(tmp_path):
+    spec = {"base": BASE, "grid": {"seed": [0, 1]}}
+    out = tmp_path / "out"
+    (out / "runs" / "seed=0").mkdir(parents=True)
+    (out / "sweep.yaml").write_text(yaml.safe_dump(spec))
+    stranger = TrainConfig(env="dot-reacher-hard")
+    (out / "runs" / "seed=0" / "config.yaml").write_text(dump_config(stranger))
+    # seed=1 is given a finished-looking directory of its own config: skipped, not trained.
+    (out / "runs" / "seed=1").mkdir()
+    (out / "runs" / "seed=1" / "config.yaml").write_text(
+        dump_config(expand(spec)[1].config))
+    (out / "runs" / "seed=1" / "summary.json").write_text("{}")
+    result = run_sweep(spec, out, quiet=True)
+    assert [(r.name, r.status) for r in result.runs] == [("seed=0", "failed"),
+                                                          ("seed=1", "skipped")]
+    assert "another config" in result.runs[0].error and result.exit_status() == 1
+    assert load_config(out / "runs" / "seed=0" / "config.yaml") == stranger
+    assert "another config" in (out / "errors" / "seed=0.txt").read_text()
+
+
+# -- resume -------------------------------------------------------------------------------
+def test_interrupted_sweep_resumes_skipping_done_runs(tmp_path):
+    """SIGINT the sweep while its second run trains: the first stays as it is, the second is
+    checkpointed and later resumed (not restarted)."""
+    spec = write_spec(tmp_path / "s.yaml", {"steps": [300, 3000]}, checkpoint_every=100)
+    out = tmp_path / "out"
+    short, long = out / "runs" / "steps=300", out / "runs" / "steps=3000"
+    process = _spawn_sweep(str(spec), "--out", str(out), "--workers", "1")
+    _wait_for(lambda: (short / "summary.json").is_file()
+              and any((long / "checkpoints").glob("*.sha256")), process)
+    process.send_signal(signal.SIGINT)
+    assert process.wait(timeout=120) == 128 + signal.SIGINT, process.stderr.read()
+    assert "stopped by SIGINT" in process.stdout.read()
+    assert statuses(out) == {"steps=300": "done", "steps=3000": "interrupted"}
+    assert not (long / "summary.json").exists()
+    stopped_at = max(int(p.stem.split("_")[1]) for p in (long / "checkpoints").glob("*.pt"))
+    assert 100 <= stopped_at < 3000
+    rows_before = read_rows(long / "episodes.csv")
+    summary_before = (short / "summary.json").read_bytes()
+    mtime_before = (short / "summary.json").stat().st_mtime_ns
+
+    assert sweep(str(spec), "--out", str(out), "--workers", "1", "--quiet") == 0
+    assert statuses(out) == {"steps=300": "skipped", "steps=3000": "resumed"}
+    assert (short / "summary.json").read_bytes() == summary_before
+    assert (short / "summary.json").stat().st_mtime_ns == mtime_before
+    assert json.loads((long / "summary.json").read_text())["step"] >= 3000
+    # Resumed, not restarted: the rows written before the stop are kept as they were, wall
+    # times included (a restart would have written them again, at other times).
+    rows_after = read_rows(long / "episodes.csv")
+    assert rows_before and len(rows_after) > len(rows_before)
+    assert rows_after[:len(rows_before)] == rows_before
+    log = (out / "logs" / "steps=3000.log").read_text()
+    assert "resuming" in log and "from step 0" not in log
+
+
+# -- Ray ----------------------------------------------------------------------------------
+def test_ray_backend_runs_a_sweep_on_a_local_ray_instance(tmp_path):
+    spec = write_spec(tmp_path / "s.yaml", {"seed": [0, 1]}, threads=1)
+    out = tmp_path / "out"
+    process = _spawn_sweep(str(spec), "--out", str(out), "--backend", "ray", "--workers", "2")
+    stdout, stderr = process.communicate(timeout=300)
+    assert process.returncode == 0, stderr
+    assert "2 runs: 2 done" in stdout
+    assert statuses(out) == {"seed=0": "done", "seed=1": "done"}
+    for run in expand(load_sweep(spec)):
+        assert (out / "runs" / run.name / "summary.json").is_file()
+        assert load_config(out / "runs" / run.name / "config.yaml") == run.config
+    # The runs ran in Ray's worker processes, not in the sweep's.
+    pids = {re.search(r"\(pid (\d+)\)", (out / "logs" / f"seed={s}.log").read_text()).group(1)
+            for s in (0, 1)}
+    assert str(process.pid) not in pids
