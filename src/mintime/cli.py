@@ -116,7 +116,7 @@ def _no_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _commands() -> list[Command]:
     """(name and help, argument builder, handler) of each sub-command."""
-    from mintime import evaluate, hits, plots
+    from mintime import evaluate, hits, plots, sweep
 
     commands: list[Command] = [
         ("envs: list environments, formulations and options", _no_arguments, _envs_command),
@@ -128,6 +128,8 @@ def _commands() -> list[Command]:
          evaluate.add_arguments, evaluate.command),
         ("plot: curves across seeds with bootstrap CIs, evaluation bars, the hit histogram",
          plots.add_arguments, plots.command),
+        ("sweep: many runs from a base config and a grid (seeds x formulations), locally or "
+         "on Ray; rerun to resume", sweep.add_arguments, sweep.command),
     ]
     return commands
 

@@ -552,7 +552,9 @@ class _RayBackend:
         self._started = False
         if not ray.is_initialized():
             os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-            quiet = {"logging_level": logging.WARNING, "log_to_driver": False}
+            # Runs write their own logs (logs/NAME.log); Ray's INFO and WARNING lines (its
+            # start, token authentication) would only bury the sweep's progress.
+            quiet = {"logging_level": logging.ERROR, "log_to_driver": False}
             try:
                 if address:
                     ray.init(address=address, **quiet)
@@ -653,8 +655,9 @@ def run_sweep(spec: SweepSpec | Mapping[str, Any], out: str | Path, backend: str
     _write_index(out, ordered)
     progress = _SweepProgress(ordered, quiet)
     skipped = sum(r.status == "skipped" for r in ordered)
-    progress.say(f"sweep {out}: {len(runs)} runs, {skipped} done before, {len(todo)} to run"
-                 + (f" on {pool.limit} {backend} workers" if pool else ""))
+    progress.say(f"sweep {out}: {_count(len(runs), 'run')}, {skipped} done before, "
+                 f"{len(todo)} to run"
+                 + (f" on {_count(pool.limit, backend + ' worker')}" if pool else ""))
     stopped_by = None
     try:
         if pool is not None:
@@ -691,8 +694,9 @@ def _schedule(pool: _LocalBackend | _RayBackend, todo: deque, results: dict[str,
                 stops = len(signals)
                 todo.clear()  # never started: they stay pending
                 pool.stop(force=stops > 1)
-                progress.say(f"{signal.Signals(signals[0]).name}: stopping {len(started)} "
-                             f"running runs (they checkpoint; rerun the sweep to continue)"
+                progress.say(f"{signal.Signals(signals[0]).name}: stopping "
+                             f"{_count(len(started), 'running run')} (they checkpoint; rerun "
+                             f"the sweep to continue)"
                              + ("" if stops > 1 else "; again to kill them"))
             while todo and len(started) < pool.limit:
                 task = todo.popleft()
@@ -798,7 +802,7 @@ class _SweepProgress:
 def format_table(result: SweepResult) -> str:
     """The final report: counts, then one line per run (its error, if any)."""
     counts = result.counts()
-    lines = [f"sweep {result.out}: {len(result.runs)} runs: "
+    lines = [f"sweep {result.out}: {_count(len(result.runs), 'run')}: "
              + ", ".join(f"{n} {s}" for s, n in counts.items())]
     width = max([len(r.name) for r in result.runs] + [4])
     for r in result.runs:
@@ -810,6 +814,10 @@ def format_table(result: SweepResult) -> str:
     if result.stopped_by:
         lines.append(f"stopped by {result.stopped_by}; run the same command again to continue")
     return "\n".join(lines)
+
+
+def _count(n: int, what: str) -> str:
+    return f"{n} {what}" + ("" if n == 1 else "s")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
