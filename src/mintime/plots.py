@@ -436,6 +436,7 @@ def evaluation_bars(run_dirs: Sequence[Path], group: str, out_png: Path,
     groups = group_runs(runs, group)
     rows: list[dict] = []
     bars = []
+    snapshots: set[int] = set()
     for label, members in groups.items():
         evals = [run_evaluation(run) for run in members]
         to_goal = np.array([e.steps_to_goal for e in evals])
@@ -449,6 +450,7 @@ def evaluation_bars(run_dirs: Sequence[Path], group: str, out_png: Path,
                     for name, (n, m, lo, hi) in summary.items())
         bars.append((label, summary, sum(e.never_reached for e in evals),
                      sum(e.episodes for e in evals)))
+        snapshots.update(e.snapshot_step for e in evals)
 
     plt = _pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(max(7.0, 2.2 + 1.3 * len(bars)), 4.8), dpi=100)
@@ -482,8 +484,10 @@ def evaluation_bars(run_dirs: Sequence[Path], group: str, out_png: Path,
         fig.legend([ci_handle], [f"mean across runs of per-run means, {CONFIDENCE:.0%} "
                                  f"bootstrap CI ({CI_METHOD})"],
                    loc="lower center", fontsize="small", frameon=False)
-    fig.suptitle(title or f"{_envs(runs)}: evaluation of each run's latest snapshot, by "
-                 f"{group_field(group)}")
+    at = (f"step {min(snapshots):,}" if len(snapshots) == 1
+          else f"steps {min(snapshots):,} to {max(snapshots):,}")
+    fig.suptitle(title or f"{_envs(runs)}: evaluation of each run's latest snapshot ({at}), "
+                 f"by {group_field(group)}")
     fig.tight_layout(rect=(0, 0.05, 1, 1))
     _write_outputs(out_png, _render(plt, fig, out_png), rows,
                    [run / "evaluation.csv" for run in runs])
