@@ -46,7 +46,7 @@ import time
 import traceback
 from collections import deque
 from collections.abc import Iterator, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -150,8 +150,6 @@ def as_spec(spec: SweepSpec | Mapping[str, Any], source: str = "sweep") -> Sweep
         source = spec.source
     else:
         data = spec
-    from dataclasses import fields
-
     from mintime.config import RECORD_FIELDS, TrainConfig
 
     if data is None:
@@ -628,46 +626,55 @@ def run_sweep(spec: SweepSpec | Mapping[str, Any], out: str | Path, backend: str
     _check_tasks(runs)
     out = Path(out).absolute()  # Ray workers elsewhere need the full (shared) path
     exists = _check_sweep_dir(out, runs)
-
-    results = {r.name: RunResult(r.name, out / "runs" / r.name, "pending") for r in runs}
-    todo = deque()
-    for run in runs:
-        try:
-            state = _run_state(results[run.name].run_dir, run.config)
-        except UserError as error:
-            results[run.name].status, results[run.name].error = "failed", str(error)
-            continue
-        if state == "done":
-            results[run.name].status = "skipped"
-        else:
-            todo.append({"name": run.name, "run_dir": str(results[run.name].run_dir),
-                         "log": str(out / "logs" / f"{run.name}.log"),
-                         "config": run.config.to_dict()})
+    results, todo = _plan(runs, out)
+    ordered = list(results.values())
 
     pool = None
-    if todo:
-        pool = _RayBackend(workers, address) if backend == "ray" else _LocalBackend(workers)
-    _create_sweep_dir(out, spec, exists)
-    ordered = list(results.values())
-    for r in ordered:
-        if r.status in ("skipped", "failed"):
-            _record_error(out, r, None)
-    _write_index(out, ordered)
-    progress = _SweepProgress(ordered, quiet)
-    skipped = sum(r.status == "skipped" for r in ordered)
-    progress.say(f"sweep {out}: {_count(len(runs), 'run')}, {skipped} done before, "
-                 f"{len(todo)} to run"
-                 + (f" on {_count(pool.limit, backend + ' worker')}" if pool else ""))
+    progress = None
     stopped_by = None
     try:
+        if todo:  # Ray starts (or is found missing) before anything is written
+            pool = _RayBackend(workers, address) if backend == "ray" else _LocalBackend(workers)
+        _create_sweep_dir(out, spec, exists)
+        for r in ordered:
+            if r.status in ("skipped", "failed"):
+                _record_error(out, r, None)
+        _write_index(out, ordered)
+        progress = _SweepProgress(ordered, quiet)
+        skipped = sum(r.status == "skipped" for r in ordered)
+        progress.say(f"sweep {out}: {_count(len(runs), 'run')}, {skipped} done before, "
+                     f"{len(todo)} to run"
+                     + (f" on {_count(pool.limit, backend + ' worker')}" if pool else ""))
         if pool is not None:
             stopped_by = _schedule(pool, todo, results, out, progress)
     finally:
         if pool is not None:
             pool.close()
-        progress.close()
+        if progress is not None:
+            progress.close()
     _write_index(out, ordered)
     return SweepResult(out=out, runs=ordered, stopped_by=stopped_by)
+
+
+def _plan(runs: list[SweepRun], out: Path) -> tuple[dict[str, RunResult], deque]:
+    """Each run's result so far (skipped when done before, failed when its directory holds
+    something else, else pending) and the tasks of the pending ones, in order."""
+    results = {r.name: RunResult(r.name, out / "runs" / r.name, "pending") for r in runs}
+    todo: deque = deque()
+    for run in runs:
+        result = results[run.name]
+        try:
+            state = _run_state(result.run_dir, run.config)
+        except UserError as error:
+            result.status, result.error = "failed", str(error)
+            continue
+        if state == "done":
+            result.status = "skipped"
+        else:
+            todo.append({"name": run.name, "run_dir": str(result.run_dir),
+                         "log": str(out / "logs" / f"{run.name}.log"),
+                         "config": run.config.to_dict()})
+    return results, todo
 
 
 def _schedule(pool: _LocalBackend | _RayBackend, todo: deque, results: dict[str, RunResult],
