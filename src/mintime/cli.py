@@ -116,7 +116,7 @@ def _no_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _commands() -> list[Command]:
     """(name and help, argument builder, handler) of each sub-command."""
-    from mintime import evaluate, hits, plots, sweep
+    from mintime import evaluate, hits, plots, reproduce, sweep
 
     commands: list[Command] = [
         ("envs: list environments, formulations and options", _no_arguments, _envs_command),
@@ -124,12 +124,15 @@ def _commands() -> list[Command]:
          _train_command),
         ("hits: initial-policy target hits per time limit, and the time limit to use "
          "(Sec. 5)", hits.add_arguments, hits.command),
-        ("evaluate: steps to goal and steps on goal of a run's policy (Sec. 4)",
+        ("evaluate: steps to goal and steps on goal of a run's policy, or its returns on "
+         "every formulation's task (Sec. 4)",
          evaluate.add_arguments, evaluate.command),
         ("plot: curves across seeds with bootstrap CIs, evaluation bars, the hit histogram",
          plots.add_arguments, plots.command),
         ("sweep: many runs from a base config and a grid (seeds x formulations), locally or "
          "on Ray; rerun to resume", sweep.add_arguments, sweep.command),
+        ("reproduce: the paper's simulation studies, one command each: formulations "
+         "(Sec. 4), timeouts and hits (Sec. 5)", reproduce.add_arguments, reproduce.command),
     ]
     return commands
 

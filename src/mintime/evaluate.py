@@ -271,7 +271,8 @@ def command(args: argparse.Namespace) -> int:
                             "it writes eval.csv itself; evaluate it once it is done")
         names = SCORED_FORMULATIONS if args.formulation == "all" else (args.formulation,)
         return _score_snapshots(run, config, chosen, names, episodes, seed, threads, extra)
-    return _steps_to_goal(run, config, chosen, episodes, episode_steps, seed, threads, extra)
+    write_evaluation(run.path, chosen, episodes, episode_steps, seed, threads, extra)
+    return 0
 
 
 def load_policy(path: Path) -> Any:
@@ -287,15 +288,27 @@ def load_policy(path: Path) -> Any:
         raise UserError(f"{path}: not a readable snapshot ({error})") from None
 
 
-def _steps_to_goal(run: Any, config: Any, chosen: list[int], episodes: int, episode_steps: int,
-                   seed: int, threads: int, extra: dict[str, Any]) -> int:
-    from mintime.rundir import atomic_write_text
+def write_evaluation(run_dir: str | Path, snapshots: list[int] | None = None, episodes: int = 500,
+                     episode_steps: int = 5000, seed: int = 0, threads: int = 1,
+                     env_kwargs: dict[str, Any] | None = None, echo: bool = True) -> Path:
+    """Steps to goal and steps on goal of a run's snapshots (default: the newest) into its
+    `evaluation.csv`, replacing the file; a summary per snapshot on stdout when `echo`."""
+    from mintime.rundir import RunDir, atomic_write_text
     from mintime.stats import mean_ci95
 
-    options = evaluation_env_options(config.env, config.env_kwargs, extra)
+    def say(text: str) -> None:
+        if echo:
+            print(text)
+
+    run = RunDir.open(run_dir)
+    config = run.config()
+    chosen = snapshots if snapshots is not None else run.snapshot_steps()[-1:]
+    if not chosen:
+        raise UserError(f"{run.snapshots} holds no snapshots")
+    options = evaluation_env_options(config.env, config.env_kwargs, env_kwargs or {})
     lines = [",".join(EVALUATION_COLUMNS)]
-    print(f"{config.env} ({config.formulation}): {episodes} episodes x {episode_steps:,} "
-          f"steps per snapshot, deterministic policy, seed {seed}")
+    say(f"{config.env} ({config.formulation}): {episodes} episodes x {episode_steps:,} "
+        f"steps per snapshot, deterministic policy, seed {seed}")
     for step in chosen:
         policy = load_policy(run.snapshots / f"step_{step}.pt")
         flags = goal_flags(policy, config.env, options, episodes, episode_steps, seed, threads)
@@ -303,18 +316,19 @@ def _steps_to_goal(run: Any, config: Any, chosen: list[int], episodes: int, epis
         for i, (a, b) in enumerate(zip(to_goal, on_goal, strict=True)):
             lines.append(f"{step},{i},{'' if np.isnan(a) else int(a)},{int(b)}")
         reached = ~np.isnan(to_goal)
-        print(f" snapshot step {step:,}")
+        say(f" snapshot step {step:,}")
         if reached.any():
             m, lo, hi = mean_ci95(to_goal[reached])
-            print(f"  steps to goal  {m:9.1f}  95% CI [{lo:.1f}, {hi:.1f}]  "
-                  f"(episodes that reached the goal: {reached.sum()} of {episodes})")
+            say(f"  steps to goal  {m:9.1f}  95% CI [{lo:.1f}, {hi:.1f}]  "
+                f"(episodes that reached the goal: {reached.sum()} of {episodes})")
         else:
-            print(f"  steps to goal  -  (no episode reached the goal: 0 of {episodes})")
+            say(f"  steps to goal  -  (no episode reached the goal: 0 of {episodes})")
         m, lo, hi = mean_ci95(on_goal.astype(float))
-        print(f"  steps on goal  {m:9.1f}  95% CI [{lo:.1f}, {hi:.1f}]")
-    atomic_write_text(run.path / "evaluation.csv", "\n".join(lines) + "\n")
-    print(f"wrote {run.path / 'evaluation.csv'}")
-    return 0
+        say(f"  steps on goal  {m:9.1f}  95% CI [{lo:.1f}, {hi:.1f}]")
+    path = run.path / "evaluation.csv"
+    atomic_write_text(path, "\n".join(lines) + "\n")
+    say(f"wrote {path}")
+    return path
 
 
 def _score_snapshots(run: Any, config: Any, chosen: list[int], names: tuple[str, ...],
