@@ -453,3 +453,12 @@ def test_legend_says_n_and_the_interval(sweep, tmp_path, monkeypatch):
     plots.curves([sweep], "return", "formulation", tmp_path / "c.png")
     assert legends == ["guiding: n=1, mean only (no CI)",
                        "min-time: n=2, mean, 95% bootstrap CI (BCa)"]
+
+
+def test_bootstrap_ci_of_no_values_is_nan():
+    from mintime.stats import bootstrap_ci
+
+    mean, low, high = bootstrap_ci(np.array([]))
+    assert np.isnan(mean) and np.isnan(low) and np.isnan(high)
+    mean, low, high = bootstrap_ci(np.zeros((0, 3)))
+    assert mean.shape == (3,) and np.isnan(mean).all() and np.isnan(low).all()

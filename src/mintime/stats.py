@@ -50,8 +50,8 @@ def bootstrap_ci(
 
     Special cases, per position:
 
-    - fewer than two values along `axis`: the mean, with NaN bounds (one value has no
-      interval);
+    - fewer than two values along `axis`: the mean (NaN with none), with NaN bounds (one value
+      has no interval);
     - all values equal: both bounds are that value (every resample has that mean; BCa itself
       would be undefined here);
     - any NaN among the values: NaN mean and bounds.
@@ -64,7 +64,7 @@ def bootstrap_ci(
     data = np.moveaxis(np.asarray(samples, dtype=np.float64), axis, 0)
     n = data.shape[0]
     shape = data.shape[1:]
-    flat = data.reshape(n, -1)
+    flat = data.reshape(n, int(np.prod(shape, dtype=np.int64)))
     mean = flat.mean(axis=0) if n else np.full(flat.shape[1], np.nan)
     low = np.full_like(mean, np.nan)
     high = np.full_like(mean, np.nan)
