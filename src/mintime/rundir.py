@@ -136,9 +136,7 @@ class RunDir:
         run = cls(path)
         if not (run.path / "config.yaml").is_file():
             raise UserError(f"{run.path} is not a run directory (no config.yaml)")
-        run.checkpoints.mkdir(exist_ok=True)
-        run.snapshots.mkdir(exist_ok=True)
-        return run
+        return run  # opening writes nothing: analysis reads run directories
 
     def config(self) -> TrainConfig:
         return load_config(self.path / "config.yaml")
@@ -162,6 +160,7 @@ class RunDir:
         torch.save({"format": CHECKPOINT_FORMAT, "step": step, **state}, buffer)
         data = buffer.getvalue()
         path = self.checkpoints / f"step_{step}.pt"
+        self.checkpoints.mkdir(exist_ok=True)
         atomic_write_bytes(path, data)
         atomic_write_text(path.with_suffix(".sha256"), hashlib.sha256(data).hexdigest() + "\n")
         for old in self.checkpoint_steps()[:-CHECKPOINTS_KEPT]:
@@ -191,6 +190,7 @@ class RunDir:
         buffer = io.BytesIO()
         torch.save({"step": step, **state}, buffer)
         path = self.snapshots / f"step_{step}.pt"
+        self.snapshots.mkdir(exist_ok=True)
         atomic_write_bytes(path, buffer.getvalue())
         return path
 
