@@ -28,6 +28,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from mintime.errors import UserError
+from mintime.values import parse_integer
 
 EVALUATION_COLUMNS = ("snapshot_step", "episode", "steps_to_goal", "steps_on_goal")
 EVAL_COLUMNS = ("step", "formulation", "return_mean", "return_ci_low", "return_ci_high",
@@ -244,10 +245,10 @@ def command(args: argparse.Namespace) -> int:
     from mintime.rundir import RunDir
 
     scoring = args.formulation is not None
-    episodes = _positive_int("--episodes", args.episodes or ("10" if scoring else "500"))
-    episode_steps = _positive_int("--episode-steps", args.episode_steps)
-    seed = _positive_int("--seed", args.seed, allow_zero=True)
-    threads = (_positive_int("--threads", args.threads) if args.threads
+    episodes = parse_integer("--episodes", args.episodes or ("10" if scoring else "500"), 1)
+    episode_steps = parse_integer("--episode-steps", args.episode_steps, 1)
+    seed = parse_integer("--seed", args.seed, 0)
+    threads = (parse_integer("--threads", args.threads, 1) if args.threads
                else os.cpu_count() or 1)
     extra = parse_env_kwargs(args.env_kwargs)
     torch.set_num_threads(1)
@@ -260,8 +261,8 @@ def command(args: argparse.Namespace) -> int:
     if args.all_snapshots:
         chosen = steps
     else:
-        step = steps[-1] if args.snapshot == "latest" else _positive_int("--snapshot",
-                                                                         args.snapshot)
+        step = (steps[-1] if args.snapshot == "latest"
+                else parse_integer("--snapshot", args.snapshot, 0))
         if step not in steps:
             raise UserError(f"no snapshot at step {step} in {run.snapshots}; have {steps}")
         chosen = [step]
@@ -364,14 +365,3 @@ def _score_snapshots(run: Any, config: Any, chosen: list[int], names: tuple[str,
     write_csv(path, EVAL_COLUMNS, rows)
     print(f"wrote {path}")
     return 0
-
-
-def _positive_int(flag: str, text: str, allow_zero: bool = False) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise UserError(f"{flag} must be an integer, got {text!r}") from None
-    if value < 0 or (value == 0 and not allow_zero):
-        raise UserError(f"{flag} must be {'non-negative' if allow_zero else 'positive'}, "
-                        f"got {value}")
-    return value

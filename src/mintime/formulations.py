@@ -23,15 +23,7 @@ import gymnasium as gym
 import numpy as np
 
 from mintime.envs.base import GoalEnv
-
-
-def _integer_at_least(name: str, value: Any, minimum: int) -> int:
-    """`value` as an int >= `minimum` (integral floats accepted, bools not), or ValueError."""
-    kind = "a positive" if minimum == 1 else "a non-negative"
-    if (isinstance(value, bool) or not isinstance(value, int | np.integer | float)
-            or not np.isfinite(value) or value != int(value) or value < minimum):
-        raise ValueError(f"{name} must be {kind} integer, got {value!r}")
-    return int(value)
+from mintime.values import integer
 
 
 class Formulation(gym.Wrapper):
@@ -100,8 +92,8 @@ class MinimumTime(Formulation):
 
     def __init__(self, env: GoalEnv, time_limit: int = 1000, reset_penalty: int = 20) -> None:
         super().__init__(env)
-        self.time_limit = _integer_at_least("time_limit", time_limit, 1)
-        self.reset_penalty = _integer_at_least("reset_penalty", reset_penalty, 0)
+        self.time_limit = integer("time_limit", time_limit, 1)
+        self.reset_penalty = integer("reset_penalty", reset_penalty, 0)
         self._episode = _MinimumTimeEpisode()
         self._sub_episode_steps = 0
         self._timed_out = False
@@ -162,7 +154,7 @@ class _FixedLength(Formulation):
 
     def __init__(self, env: GoalEnv, episode_length: int = 1000) -> None:
         super().__init__(env)
-        self.episode_length = _integer_at_least("episode_length", episode_length, 1)
+        self.episode_length = integer("episode_length", episode_length, 1)
         self._reset_counters()
 
     @staticmethod

@@ -59,6 +59,7 @@ import numpy as np
 
 from mintime.errors import UserError
 from mintime.stats import mean_ci95
+from mintime.values import integer, number, parse_integer
 
 POLICIES = ("squashed", "gaussian", "uniform")
 #: Sec. 6: "an average of 10 target hits per 20K steps is sufficient for successful learning".
@@ -223,37 +224,26 @@ def _check_grid(
 ) -> tuple[tuple[int, ...], tuple[int, ...]]:
     if policy not in POLICIES:
         raise UserError(f"unknown policy {policy!r}; valid policies: {', '.join(POLICIES)}")
-    limits = [_integer("time limit", t) for t in time_limits]
-    if not limits or min(limits) <= 0:
-        raise UserError(f"time limits must be positive integers, got {list(time_limits)}")
+    limits = [integer("time limit", t, 1) for t in time_limits]
+    if not limits:
+        raise UserError("time limits: none given")
     if isinstance(seeds, int | np.integer) and not isinstance(seeds, bool):
         if seeds < 1:
             raise UserError(f"seeds must be at least 1, got {seeds}")
         seed_list = tuple(range(int(seeds)))
     else:
-        seed_list = tuple(_integer("seed", s) for s in seeds)
+        seed_list = tuple(integer("seed", s) for s in seeds)
         if not seed_list or len(set(seed_list)) != len(seed_list) or min(seed_list) < 0:
             raise UserError(f"seeds must be distinct non-negative integers, got {seeds!r}")
-    if _integer("steps", steps) < 1:
-        raise UserError(f"steps must be at least 1, got {steps}")
-    if _integer("reset penalty", reset_penalty) < 0:
-        raise UserError(f"reset penalty must be non-negative, got {reset_penalty}")
+    integer("steps", steps, 1)
+    integer("reset penalty", reset_penalty, 0)
     return tuple(sorted(set(limits))), seed_list
-
-
-def _integer(name: str, value: Any) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer | float) or (
-            value != int(value)):
-        raise UserError(f"{name} must be an integer, got {value!r}")
-    return int(value)
 
 
 def _threads(threads: int | None) -> int:
     if threads is None:
         return min(os.cpu_count() or 1, 8)
-    if _integer("threads", threads) < 1:
-        raise UserError(f"threads must be at least 1, got {threads}")
-    return int(threads)
+    return integer("threads", threads, 1)
 
 
 def _count_generic(
@@ -813,18 +803,12 @@ def command(args: argparse.Namespace) -> int:
     if not args.env:
         raise UserError("--env is required (see `mintime envs`)")
     get_spec(args.env)
-    time_limits = [_parse_int("--time-limits", t) for t in args.time_limits.split(",")]
-    if min(time_limits) <= 0:
-        raise UserError(f"--time-limits must be positive, got {args.time_limits}")
-    seeds = _parse_int("--seeds", args.seeds)
-    if seeds < 1:
-        raise UserError(f"--seeds must be at least 1, got {seeds}")
-    steps = _parse_int("--steps", args.steps)
-    if steps < 1:
-        raise UserError(f"--steps must be at least 1, got {steps}")
-    reset_penalty = _parse_int("--reset-penalty", args.reset_penalty)
-    threshold = _parse_float("--threshold", args.threshold)
-    threads = None if args.threads is None else _parse_int("--threads", args.threads)
+    time_limits = [parse_integer("--time-limits", t, 1) for t in args.time_limits.split(",")]
+    seeds = parse_integer("--seeds", args.seeds, 1)
+    steps = parse_integer("--steps", args.steps, 1)
+    reset_penalty = parse_integer("--reset-penalty", args.reset_penalty)
+    threshold = number("--threshold", args.threshold)
+    threads = None if args.threads is None else parse_integer("--threads", args.threads, 1)
     if args.policy not in POLICIES:
         raise UserError(f"unknown --policy {args.policy!r}; valid: {', '.join(POLICIES)}")
     env_kwargs = parse_env_kwargs(args.env_kwargs)
@@ -854,26 +838,6 @@ def format_table(result: HitsResult) -> str:
         lines.append(f"{row['time_limit']:>10}  {row['mean_hits']:>9.2f}  {ci:>15}  "
                      f"{row['min']:>5}  {row['max']:>5}")
     return "\n".join(lines)
-
-
-def _parse_int(flag: str, text: str) -> int:
-    try:
-        value = float(text)
-    except ValueError:
-        raise UserError(f"{flag} must be an integer, got {text!r}") from None
-    if not math.isfinite(value) or value != int(value):
-        raise UserError(f"{flag} must be an integer, got {text!r}")
-    return int(value)
-
-
-def _parse_float(flag: str, text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise UserError(f"{flag} must be a number, got {text!r}") from None
-    if not math.isfinite(value) or value <= 0:
-        raise UserError(f"{flag} must be a positive number, got {text!r}")
-    return value
 
 
 def _check_writable(out: Path) -> None:

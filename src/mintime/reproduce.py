@@ -47,6 +47,7 @@ from typing import Any
 import numpy as np
 
 from mintime.errors import UserError
+from mintime.values import number, parse_integer
 
 STUDIES = ("formulations", "timeouts", "hits")
 #: The paper's runs per curve (Secs. 4 and 5).
@@ -523,14 +524,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def command(args: argparse.Namespace) -> int:
     settings = Settings(
-        study=args.study, out=Path(args.out), scale=_positive_float("--scale", args.scale),
-        seeds=_positive_int("--seeds", args.seeds),
+        study=args.study, out=Path(args.out), scale=number("--scale", args.scale),
+        seeds=parse_integer("--seeds", args.seeds, 1),
         envs=_envs(args.envs, args.study) if args.envs else None,
-        time_limits=(tuple(_positive_int("--time-limits", t) for t in args.time_limits.split(","))
-                     if args.time_limits else None),
-        final_episodes=_positive_int("--final-episodes", args.final_episodes),
-        final_steps=_positive_int("--final-steps", args.final_steps),
-        backend=args.backend, workers=_positive_int("--workers", args.workers)
+        time_limits=(tuple(parse_integer("--time-limits", t, 1)
+                           for t in args.time_limits.split(",")) if args.time_limits else None),
+        final_episodes=parse_integer("--final-episodes", args.final_episodes, 1),
+        final_steps=parse_integer("--final-steps", args.final_steps, 1),
+        backend=args.backend, workers=parse_integer("--workers", args.workers, 1)
         if args.workers else None, address=args.address, quiet=args.quiet,
         command=_command_line(args))
     if args.time_limits and args.study == "formulations":
@@ -565,23 +566,3 @@ def _envs(text: str, study: str) -> tuple[str, ...]:
         raise UserError(f"--envs: {', '.join(unknown) or text!r} not in the {study} study's "
                         f"tasks ({', '.join(valid)})")
     return envs
-
-
-def _positive_int(flag: str, text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise UserError(f"{flag} must be a positive integer, got {text!r}") from None
-    if value <= 0:
-        raise UserError(f"{flag} must be a positive integer, got {value}")
-    return value
-
-
-def _positive_float(flag: str, text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise UserError(f"{flag} must be a positive number, got {text!r}") from None
-    if not (math.isfinite(value) and value > 0):
-        raise UserError(f"{flag} must be a positive number, got {text!r}")
-    return value
