@@ -1,0 +1,609 @@
+"""Soft Actor-Critic from pixels and proprioception (Appendix A.2 of the paper).
+
+Read top to bottom: config -> image crops -> encoder (convolutions + spatial softmax) -> the
+agent, whose :meth:`PixelSAC.update` is one gradient step in the order critic (with the encoder),
+actor, temperature, target networks.
+
+What the paper fixes (Appendix A.1/A.2) and this file implements:
+
+* encoder: 4 convolutions, 32 channels, 3x3 kernels, strides 2, 2, 2, 1, ReLU after each, then a
+  spatial softmax that turns each of the 32 feature maps into one expected image position
+  ``(x, y)`` (Levine et al., 2016): 64 numbers;
+* the keypoints concatenated with the proprioception (and, for robot tasks, the previous
+  action) feed MLPs [512, 512] with ReLU: the squashed-Gaussian actor and the twin critics;
+* the encoder learns from the critic loss only: the actor reads the critic's features
+  *detached*, so no actor gradient reaches the convolutions;
+* random-crop augmentation of the minibatches (RAD, Laskin et al., 2020);
+* the SAC settings of Appendix A.1 (:class:`mintime.agents.sac.SACConfig`).
+
+What it decides where the paper is silent (documented in docs/pixel_sac.md):
+
+* Crop: the env renders ``H x W``; the networks see ``(H - 2 pad) x (W - 2 pad)`` (``crop_pad``,
+  default 4: 100 x 100 -> 92 x 92). Updates take an independent uniformly random crop of each
+  image of the batch (obs and next_obs alike, shifts of up to +-pad pixels around the centre);
+  acting takes the centre crop.
+* The target critic has a target encoder, Polyak-averaged with it (``encoder_tau``, default the
+  critic's ``tau``). The next action ``a' ~ pi(.|s')`` of the critic target is drawn from the
+  *online* encoder's features of ``s'``, the policy's own view of ``s'``.
+* Convolutions without padding; pixels enter as float 0..255 and the 1/255 scale is folded
+  into the first convolution's weights (one less pass over the batch).
+* The actor's output layer starts at zero, as in :class:`mintime.agents.sac.SAC`: the initial
+  policy is exactly ``tanh(N(0, I))`` for every image.
+
+Speed (``bench/pixel_sac.py``; the convolutions are ~all of the time):
+
+* channels-last tensors throughout the encoder (oneDNN's native layout on CPU: ~1.8x faster
+  convolutions than NCHW); the crop writes channels-last directly from the uint8 batch;
+* three encoder passes per update instead of a straightforward implementation's four: online
+  with gradient on ``s`` (critic loss, and its detached output is the actor's input), online
+  without gradient on ``s'`` (next action), target on ``s'`` (target Q);
+* ``config.compile=True`` wraps the encoder passes in ``torch.compile`` (off by default).
+
+Observations are dicts: ``pixels`` uint8 ``(C, H, W)`` (stacked RGB frames, oldest first) or a
+batch ``(B, C, H, W)``, ``proprio`` float ``(P,)`` / ``(B, P)``, and with
+``previous_action=True`` ``prev_action`` ``(A,)`` / ``(B, A)``. Batches are
+:class:`mintime.agents.replay.PixelBatch` (or any 5-tuple ``obs, action, reward, next_obs,
+terminated`` with dict observations of tensors on the agent's device).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import numbers
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from mintime.agents.sac import (
+    Actor,
+    SACConfig,
+    TwinQ,
+    _adam,
+    _init_uniform_,
+    _seeds,
+    squashed_sample,
+    twin_q_forward,
+)
+
+PIXELS_KEY = "pixels"
+PROPRIO_KEY = "proprio"
+PREV_ACTION_KEY = "prev_action"
+
+
+@dataclass
+class PixelSACConfig(SACConfig):
+    """Hyper-parameters of :class:`PixelSAC`: :class:`SACConfig`'s plus the encoder's.
+
+    The convolution defaults are Appendix A.2's; ``crop_pad`` and ``encoder_tau`` are this
+    implementation's choices (the paper does not give them).
+    """
+
+    # Appendix A.2: four conv layers, 32 channels, 3x3 kernels, strides 2, 2, 2, 1.
+    conv_channels: int = 32
+    conv_strides: tuple[int, ...] = (2, 2, 2, 1)
+    conv_kernel: int = 3
+    conv_padding: int = 0
+    #: The networks see the image minus ``crop_pad`` pixels on every side (random position in
+    #: updates, centre when acting).
+    crop_pad: int = 4
+    #: Append the previous action (obs key ``prev_action``) to the proprioception (robot tasks).
+    previous_action: bool = False
+    #: Polyak rate of the target encoder; None -> ``tau``.
+    encoder_tau: float | None = None
+    #: Channels-last memory layout for the convolutions (faster on CPU and on recent GPUs).
+    channels_last: bool = True
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        self.conv_strides = tuple(self.conv_strides)
+        problems = []
+
+        def integer(x: Any) -> bool:
+            return isinstance(x, numbers.Integral) and not isinstance(x, bool)
+
+        def positive_int(x: Any) -> bool:
+            return integer(x) and x > 0
+
+        if not positive_int(self.conv_channels):
+            problems.append(f"conv_channels must be a positive int, got {self.conv_channels}")
+        if not self.conv_strides or not all(positive_int(s) for s in self.conv_strides):
+            problems.append(
+                f"conv_strides must be a non-empty list of positive ints, got {self.conv_strides}"
+            )
+        else:
+            self.conv_strides = tuple(int(s) for s in self.conv_strides)
+        if not positive_int(self.conv_kernel):
+            problems.append(f"conv_kernel must be a positive int, got {self.conv_kernel}")
+        for name in ("conv_padding", "crop_pad"):
+            value = getattr(self, name)
+            if not integer(value) or value < 0:
+                problems.append(f"{name} must be an int >= 0, got {value}")
+        if self.encoder_tau is not None and not 0 < self.encoder_tau <= 1:
+            problems.append(f"encoder_tau must be in (0, 1] or None, got {self.encoder_tau}")
+        if problems:
+            raise ValueError("invalid PixelSACConfig: " + "; ".join(problems))
+
+
+# ------------------------------------------------------------------------------------- crops
+def centre_offsets(n: int, image_hw: tuple[int, int], crop_hw: tuple[int, int], device=None):
+    """Top-left corners ``(top, left)``, each ``(n,)`` int64, of the centre crop."""
+    top = (image_hw[0] - crop_hw[0]) // 2
+    left = (image_hw[1] - crop_hw[1]) // 2
+    return (
+        torch.full((n,), top, dtype=torch.long, device=device),
+        torch.full((n,), left, dtype=torch.long, device=device),
+    )
+
+
+def random_offsets(
+    n: int, image_hw: tuple[int, int], crop_hw: tuple[int, int], generator: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Uniform top-left corners ``(top, left)`` (each ``(n,)``) of crops inside the image."""
+    device = generator.device
+    top = torch.randint(0, image_hw[0] - crop_hw[0] + 1, (n,), generator=generator, device=device)
+    left = torch.randint(0, image_hw[1] - crop_hw[1] + 1, (n,), generator=generator, device=device)
+    return top, left
+
+
+def crop(
+    pixels: torch.Tensor,
+    top: torch.Tensor,
+    left: torch.Tensor,
+    crop_hw: tuple[int, int],
+    channels_last: bool = True,
+) -> torch.Tensor:
+    """Crop ``(B, C, H, W)`` images (any dtype, any strides) at per-image corners to float32.
+
+    Returns ``(B, C, h, w)`` float32 holding the pixel values unscaled (0..255 for uint8),
+    in channels-last memory (``channels_last=True``) or contiguous NCHW. Image ``i`` is
+    ``pixels[i, :, top[i]:top[i] + h, left[i]:left[i] + w]``.
+    """
+    b, c = pixels.shape[:2]
+    h, w = crop_hw
+    if pixels.device.type == "cpu":
+        # A loop of slice copies (uint8, into the output layout), then one float conversion:
+        # measured ~1.6x faster on CPU than one advanced-indexing gather.
+        tops, lefts = top.tolist(), left.tolist()
+        if channels_last:
+            out = torch.empty((b, h, w, c), dtype=pixels.dtype)
+            for i in range(b):
+                y, x = tops[i], lefts[i]
+                out[i].copy_(pixels[i, :, y : y + h, x : x + w].permute(1, 2, 0))
+            return out.float().permute(0, 3, 1, 2)
+        out = torch.empty((b, c, h, w), dtype=pixels.dtype)
+        for i in range(b):
+            y, x = tops[i], lefts[i]
+            out[i].copy_(pixels[i, :, y : y + h, x : x + w])
+        return out.float()
+    # On an accelerator: one gather kernel instead of B small copies.
+    rows = (top[:, None] + torch.arange(h, device=pixels.device))[:, :, None]  # (B, h, 1)
+    cols = (left[:, None] + torch.arange(w, device=pixels.device))[:, None, :]  # (B, 1, w)
+    batch = torch.arange(b, device=pixels.device)[:, None, None]
+    # Advanced indices around a slice put the indexed dims first: (B, h, w, C), channels-last.
+    nhwc = pixels[batch, :, rows, cols]
+    out = nhwc.float().permute(0, 3, 1, 2)
+    return out if channels_last else out.contiguous()
+
+
+# ------------------------------------------------------------------------------------- encoder
+def conv_output_hw(
+    image_hw: tuple[int, int], strides: Sequence[int], kernel: int, padding: int
+) -> tuple[int, int]:
+    """Spatial size after the convolution stack (may be < 1 for too small an image)."""
+    h, w = image_hw
+    for s in strides:
+        h = (h + 2 * padding - kernel) // s + 1
+        w = (w + 2 * padding - kernel) // s + 1
+    return h, w
+
+
+def keypoint_grid(h: int, w: int) -> torch.Tensor:
+    """``(h * w, 2)`` image coordinates ``(x, y)`` of the pixel centres, row-major.
+
+    ``x`` runs from -1 (left column) to 1 (right column), ``y`` from -1 (top row) to 1 (bottom
+    row); a single row or column sits at 0.
+    """
+
+    def axis(n: int) -> torch.Tensor:
+        return torch.zeros(1) if n == 1 else torch.linspace(-1.0, 1.0, n)
+
+    ys, xs = torch.meshgrid(axis(h), axis(w), indexing="ij")
+    return torch.stack((xs.reshape(-1), ys.reshape(-1)), dim=-1)
+
+
+def spatial_softmax(features: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
+    """Feature maps ``(B, C, h, w)`` -> expected keypoint coordinates ``(B, 2C)``.
+
+    For each channel, a softmax over its ``h * w`` positions gives a distribution over the image;
+    its mean position ``(x, y)`` (in :func:`keypoint_grid` coordinates) is that channel's keypoint.
+    The output is ``[x_0, y_0, x_1, y_1, ...]``.
+    """
+    b, c, h, w = features.shape
+    # (B, h*w, C): a view for channels-last maps (a copy for NCHW ones).
+    flat = features.permute(0, 2, 3, 1).reshape(b, h * w, c)
+    attention = flat.softmax(dim=1)
+    keypoints = torch.bmm(attention.transpose(1, 2), grid.expand(b, *grid.shape))  # (B, C, 2)
+    return keypoints.reshape(b, 2 * c)
+
+
+class PixelEncoder(nn.Module):
+    """Convolutions + ReLU + spatial softmax: images ``(B, C, h, w)`` -> keypoints ``(B, 2K)``.
+
+    The input holds raw pixel values (float 0..255); the first layer applies the 1/255 scale to
+    its weights instead of to the batch (the same function, one pass over the images fewer).
+    Each convolution is initialised like ``nn.Conv2d``, from ``gen``.
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        image_hw: tuple[int, int],
+        channels: int,
+        strides: Sequence[int],
+        kernel: int,
+        padding: int,
+        gen: torch.Generator,
+    ) -> None:
+        super().__init__()
+        out_hw = conv_output_hw(image_hw, strides, kernel, padding)
+        if min(out_hw) < 1:
+            raise ValueError(
+                f"image {image_hw[0]}x{image_hw[1]} (after cropping) is too small for the "
+                f"encoder: its feature maps would be {out_hw[0]}x{out_hw[1]}"
+            )
+        self.convs = nn.ModuleList()
+        c_in = in_channels
+        for stride in strides:
+            conv = nn.Conv2d(c_in, channels, kernel, stride=stride, padding=padding)
+            fan_in = c_in * kernel * kernel
+            _init_uniform_(conv.weight, fan_in, gen)
+            _init_uniform_(conv.bias, fan_in, gen)
+            self.convs.append(conv)
+            c_in = channels
+        self.out_hw = out_hw
+        self.feature_dim = 2 * channels
+        self.register_buffer("grid", keypoint_grid(*out_hw), persistent=False)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        h = images
+        for i, conv in enumerate(self.convs):
+            weight = conv.weight * (1.0 / 255.0) if i == 0 else conv.weight
+            # In-place ReLU is safe under autograd: a convolution's backward needs its input,
+            # not its output.
+            h = F.conv2d(h, weight, conv.bias, conv.stride, conv.padding).relu_()
+        return spatial_softmax(h, self.grid)
+
+
+# ------------------------------------------------------------------------------------- agent
+def _as_tensor(x: Any, device: torch.device) -> torch.Tensor:
+    if not isinstance(x, torch.Tensor):
+        # No copy for contiguous input (from_numpy rejects negative strides, hence this).
+        x = torch.from_numpy(np.ascontiguousarray(x))
+    return x.to(device, non_blocking=True) if x.device != device else x
+
+
+class PixelSAC:
+    """SAC with a convolutional encoder: ``act``, ``update``, and state for resume and snapshots.
+
+    Args:
+        pixel_shape: ``(C, H, W)`` of the rendered image stack (e.g. ``(9, 100, 100)`` for three
+            RGB frames); the networks see ``(C, H - 2 pad, W - 2 pad)``.
+        proprio_dim: size of ``obs["proprio"]`` (0: none), without the previous action.
+        act_dim: size of the action, in [-1, 1].
+        config: :class:`PixelSACConfig`.
+        seed: drives the initial weights (made on CPU: the same on any device) and two private
+            generators, one for ``update`` (crops and policy noise) and one for ``act``.
+        device: where networks, batches and generators live. Batches must already be there
+            (``PixelReplayBuffer(device=...)``).
+
+    Attributes: ``encoder``, ``target_encoder`` (:class:`PixelEncoder`), ``actor``, ``critic``,
+    ``target_critic``, ``log_alpha``, ``actor_opt``, ``critic_opt`` (encoder + critics),
+    ``alpha_opt``, ``target_entropy``, ``crop_hw``, ``state_dim``.
+
+    Pitfalls:
+        * Same seed + same batches + same thread count -> bit-identical parameters on CPU.
+        * Never replace a ``Parameter`` or call ``.to()`` on the modules after construction:
+          ``load_state_dict`` copies in place, and the optimizers hold the parameters.
+        * ``update`` returns detached 0-d tensors: convert them (``.item()``) only when logging.
+    """
+
+    def __init__(
+        self,
+        pixel_shape: Sequence[int],
+        proprio_dim: int,
+        act_dim: int,
+        config: PixelSACConfig | None = None,
+        seed: int = 0,
+        device: str | torch.device = "cpu",
+    ) -> None:
+        self.config = config = config if config is not None else PixelSACConfig()
+        if not isinstance(config, PixelSACConfig):
+            raise TypeError(f"config must be a PixelSACConfig, got {type(config).__name__}")
+        pixel_shape = tuple(int(d) for d in pixel_shape)
+        if len(pixel_shape) != 3 or min(pixel_shape) <= 0:
+            raise ValueError(f"pixel_shape must be (C, H, W), got {pixel_shape}")
+        if proprio_dim < 0 or act_dim <= 0:
+            raise ValueError(f"need proprio_dim >= 0 and act_dim > 0, got {proprio_dim}, {act_dim}")
+        self.pixel_shape = pixel_shape
+        self.proprio_dim, self.act_dim = int(proprio_dim), int(act_dim)
+        self.device = torch.device(device)
+        self.seed = int(seed)
+        pad = config.crop_pad
+        self.image_hw = pixel_shape[1], pixel_shape[2]
+        self.crop_hw = pixel_shape[1] - 2 * pad, pixel_shape[2] - 2 * pad
+        if min(self.crop_hw) < 1:
+            raise ValueError(f"crop_pad={pad} leaves nothing of a {self.image_hw} image")
+        init_seed, update_seed, act_seed = _seeds(self.seed, 3)
+
+        init_gen = torch.Generator().manual_seed(init_seed)
+        self.encoder = PixelEncoder(
+            pixel_shape[0],
+            self.crop_hw,
+            config.conv_channels,
+            config.conv_strides,
+            config.conv_kernel,
+            config.conv_padding,
+            init_gen,
+        )
+        extra = self.act_dim if config.previous_action else 0
+        self.state_dim = self.encoder.feature_dim + self.proprio_dim + extra
+        self.critic = TwinQ(self.state_dim, act_dim, config.hidden, init_gen)
+        self.actor = Actor(self.state_dim, act_dim, config.hidden, init_gen)
+        memory_format = torch.channels_last if config.channels_last else torch.contiguous_format
+        self.encoder.to(self.device, memory_format=memory_format)
+        self.critic.to(self.device)
+        self.actor.to(self.device)
+        self.target_encoder = copy.deepcopy(self.encoder).requires_grad_(False)
+        self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
+        self.log_alpha = nn.Parameter(
+            torch.tensor(math.log(config.init_temperature), device=self.device)
+        )
+        self.target_entropy = float(
+            -act_dim if config.target_entropy is None else config.target_entropy
+        )
+        self._update_gen = torch.Generator(self.device).manual_seed(update_seed)
+        self._act_gen = torch.Generator(self.device).manual_seed(act_seed)
+
+        # The encoder learns with the critics, from the critic loss only.
+        self.critic_opt = _adam(
+            [*self.encoder.parameters(), *self.critic.parameters()], config.critic_lr, config.betas
+        )
+        self.actor_opt = _adam(self.actor.parameters(), config.actor_lr, config.betas)
+        self.alpha_opt = _adam([self.log_alpha], config.alpha_lr, config.betas)
+        self.log_alpha.grad = torch.zeros_like(self.log_alpha)
+
+        self._critic_layers = self.critic.layers()
+        self._target_layers = self.target_critic.layers()
+        self._critic_params = list(self.critic.parameters())
+        self._target_critic_params = list(self.target_critic.parameters())
+        self._encoder_params = list(self.encoder.parameters())
+        self._target_encoder_params = list(self.target_encoder.parameters())
+        self._encoder_tau = config.tau if config.encoder_tau is None else config.encoder_tau
+
+        self._encode = self.encoder
+        self._encode_target = self.target_encoder
+        if config.compile:
+            self._encode = torch.compile(self.encoder, dynamic=False)
+            self._encode_target = torch.compile(self.target_encoder, dynamic=False)
+
+    @classmethod
+    def from_spaces(
+        cls,
+        observation_space: Any,
+        action_space: Any,
+        config: PixelSACConfig | None = None,
+        seed: int = 0,
+        device: str | torch.device = "cpu",
+    ) -> PixelSAC:
+        """Build from a Gymnasium ``Dict`` observation space (``pixels``, ``proprio``, ...)."""
+        spaces = observation_space.spaces
+        proprio = spaces.get(PROPRIO_KEY)
+        proprio_dim = 0 if proprio is None else int(np.prod(proprio.shape))
+        act_dim = int(np.prod(action_space.shape))
+        return cls(spaces[PIXELS_KEY].shape, proprio_dim, act_dim, config, seed, device)
+
+    # --------------------------------------------------------------------------- features
+    def _state(self, keypoints: torch.Tensor, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """The MLPs' input: keypoints, proprioception, previous action (if configured)."""
+        parts = [keypoints]
+        if self.proprio_dim:
+            parts.append(obs[PROPRIO_KEY].reshape(keypoints.shape[0], -1).float())
+        if self.config.previous_action:
+            parts.append(obs[PREV_ACTION_KEY].reshape(keypoints.shape[0], -1).float())
+        return torch.cat(parts, dim=-1) if len(parts) > 1 else keypoints
+
+    def _crop(self, pixels: torch.Tensor, top: torch.Tensor, left: torch.Tensor) -> torch.Tensor:
+        return crop(pixels, top, left, self.crop_hw, self.config.channels_last)
+
+    # --------------------------------------------------------------------------- acting
+    @torch.inference_mode()
+    def act(self, obs: Mapping[str, Any], deterministic: bool = False) -> np.ndarray:
+        """Action(s) in [-1, 1] as float32 NumPy: ``(act_dim,)`` for one obs, else ``(B, act_dim)``.
+
+        ``obs`` is one observation dict (``pixels`` ``(C, H, W)``) or a batch of them as a dict
+        of arrays (``pixels`` ``(B, C, H, W)``); NumPy arrays or tensors. The encoder sees the
+        centre crop. ``deterministic=True`` gives ``tanh(mean)``; otherwise a sample from the
+        agent's act generator.
+        """
+        pixels = _as_tensor(obs[PIXELS_KEY], self.device)
+        single = pixels.ndim == 3
+        if single:
+            pixels = pixels.unsqueeze(0)
+        n = pixels.shape[0]
+        parts = {PIXELS_KEY: pixels}
+        for key in (PROPRIO_KEY, PREV_ACTION_KEY):
+            if key in obs:
+                parts[key] = _as_tensor(obs[key], self.device).reshape(n, -1)
+        top, left = centre_offsets(n, self.image_hw, self.crop_hw, self.device)
+        keypoints = self.encoder(self._crop(pixels, top, left))
+        mean, log_std = self.actor(self._state(keypoints, parts))
+        if deterministic:
+            a = mean.tanh_()
+        else:
+            eps = torch.randn(mean.shape, generator=self._act_gen, device=self.device)
+            a = eps.mul_(log_std.exp_()).add_(mean).tanh_()
+        out = a.cpu().numpy()
+        return out[0] if single else out
+
+    # --------------------------------------------------------------------------- learning
+    def update(self, batch: Any) -> dict[str, torch.Tensor]:
+        """One SAC gradient step: critics and encoder, actor, temperature, then the targets.
+
+        Returns detached 0-d tensors: ``critic_loss, actor_loss, alpha_loss, alpha`` (the value
+        used in this step's losses), ``entropy`` (minus the mean log-prob of the policy's actions
+        on the batch) and ``q_mean`` (mean of both critics on the batch's actions, before the
+        step): the same keys as :meth:`mintime.agents.sac.SAC.update`.
+        """
+        obs, action, reward, next_obs, terminated = batch
+        n = action.shape[0]
+        gen = self._update_gen
+        # All randomness up front, in a fixed order, from the agent's own generator.
+        top, left = random_offsets(2 * n, self.image_hw, self.crop_hw, gen)
+        eps_next = torch.randn((n, self.act_dim), generator=gen, device=self.device)
+        eps = torch.randn((n, self.act_dim), generator=gen, device=self.device)
+        # Independent random crops of s and s' (RAD).
+        images = self._crop(obs[PIXELS_KEY], top[:n], left[:n])
+        next_images = self._crop(next_obs[PIXELS_KEY], top[n:], left[n:])
+        alpha = self.log_alpha.detach().exp()  # this step's temperature, for both losses
+
+        # Critic target: y = r + gamma * (1 - terminated) * (min_i Q_targ_i(s', a') - alpha logp'),
+        # a' ~ pi(.|s') through the online encoder (the policy's view of s'), Q_targ through the
+        # target encoder. `terminated`, not `done`: a timeout bootstraps.
+        with torch.no_grad():
+            next_state = self._state(self._encode(next_images), next_obs)
+            next_a, next_logp = squashed_sample(*self.actor(next_state), eps_next)
+            target_state = self._state(self._encode_target(next_images), next_obs)
+            q_next = twin_q_forward(self._target_layers, target_state, next_a).amin(0)
+            y = reward + self.config.gamma * (1.0 - terminated) * (q_next - alpha * next_logp)
+
+        # Critic loss 0.5 * (MSE_1 + MSE_2); its gradient trains the critics AND the encoder.
+        state = self._state(self._encode(images), obs)
+        q = twin_q_forward(self._critic_layers, state, action)  # (2, B)
+        critic_loss = 0.5 * (q - y).square().mean(-1).sum()
+        self.critic_opt.zero_grad(set_to_none=False)
+        critic_loss.backward()
+        self.critic_opt.step()
+
+        # Actor: E[alpha logp(a|s) - min_i Q_i(s, a)] on the critic's features of s, DETACHED:
+        # no actor gradient reaches the encoder (Appendix A.2). The critics are the updated ones,
+        # through detached weights: the actor loss computes no critic weight gradient.
+        state = state.detach()
+        a, logp = squashed_sample(*self.actor(state), eps)
+        frozen = [(w.detach(), b.detach()) for w, b in self._critic_layers]
+        actor_loss = (alpha * logp - twin_q_forward(frozen, state, a).amin(0)).mean()
+        self.actor_opt.zero_grad(set_to_none=False)
+        actor_loss.backward()
+        self.actor_opt.step()
+
+        # Temperature (log-alpha variant, as SAC): the gradient -(E[logp] + H_target), written
+        # directly: alpha falls while the entropy is above the target, rises below it.
+        with torch.no_grad():
+            logp_mean = logp.detach().mean()
+            entropy_gap = logp_mean + self.target_entropy
+            self.log_alpha.grad.copy_(-entropy_gap)
+            alpha_loss = -self.log_alpha.detach() * entropy_gap
+            self.alpha_opt.step()
+
+            # Targets: targ <- (1 - tau) targ + tau online, critics and encoder alike.
+            torch._foreach_lerp_(self._target_critic_params, self._critic_params, self.config.tau)
+            torch._foreach_lerp_(
+                self._target_encoder_params, self._encoder_params, self._encoder_tau
+            )
+
+        return {
+            "critic_loss": critic_loss.detach(),
+            "actor_loss": actor_loss.detach(),
+            "alpha_loss": alpha_loss,
+            "alpha": alpha,
+            "entropy": -logp_mean,
+            "q_mean": q.detach().mean(),
+        }
+
+    # --------------------------------------------------------------------------- state
+    def _dims(self) -> dict[str, Any]:
+        return {
+            "pixel_shape": self.pixel_shape,
+            "proprio_dim": self.proprio_dim,
+            "act_dim": self.act_dim,
+            "config": asdict(self.config),
+        }
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything to resume exactly (networks, targets, log_alpha, optimizers, generators).
+
+        Like ``nn.Module.state_dict`` the tensors are references to live state: ``torch.save``
+        it (or deep-copy it) before the next update. Loads with ``weights_only=True``.
+        """
+        return {
+            **self._dims(),
+            "encoder": self.encoder.state_dict(),
+            "critic": self.critic.state_dict(),
+            "actor": self.actor.state_dict(),
+            "target_encoder": self.target_encoder.state_dict(),
+            "target_critic": self.target_critic.state_dict(),
+            "log_alpha": self.log_alpha.detach(),
+            "critic_opt": self.critic_opt.state_dict(),
+            "actor_opt": self.actor_opt.state_dict(),
+            "alpha_opt": self.alpha_opt.state_dict(),
+            "update_gen": self._update_gen.get_state(),
+            "act_gen": self._act_gen.get_state(),
+        }
+
+    def _check_dims(self, state: Mapping[str, Any]) -> None:
+        saved = (tuple(state["pixel_shape"]), int(state["proprio_dim"]), int(state["act_dim"]))
+        mine = (self.pixel_shape, self.proprio_dim, self.act_dim)
+        if saved != mine:
+            raise ValueError(
+                f"agent state is for (pixel_shape, proprio_dim, act_dim)={saved}, not {mine}"
+            )
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Restore :meth:`state_dict` in place (parameters are copied into, never replaced)."""
+        self._check_dims(state)
+        for name in ("encoder", "critic", "actor", "target_encoder", "target_critic"):
+            getattr(self, name).load_state_dict(state[name])
+        with torch.no_grad():
+            self.log_alpha.copy_(state["log_alpha"])
+        for name in ("critic_opt", "actor_opt", "alpha_opt"):
+            getattr(self, name).load_state_dict(state[name])
+        self._update_gen.set_state(state["update_gen"].cpu())
+        self._act_gen.set_state(state["act_gen"].cpu())
+
+    def policy_state_dict(self) -> dict[str, Any]:
+        """A snapshot for evaluation: encoder, actor, critics, config and dims (no optimizers)."""
+
+        def cloned(module: nn.Module) -> dict[str, torch.Tensor]:
+            return {k: v.detach().clone() for k, v in module.state_dict().items()}
+
+        return {
+            **self._dims(),
+            "encoder": cloned(self.encoder),
+            "actor": cloned(self.actor),
+            "critic": cloned(self.critic),
+            "log_alpha": self.log_alpha.detach().clone(),
+        }
+
+    @classmethod
+    def from_policy_state_dict(
+        cls, state: Mapping[str, Any], device: str | torch.device = "cpu"
+    ) -> PixelSAC:
+        """Rebuild an agent able to act (and to be inspected) from :meth:`policy_state_dict`."""
+        known = {f.name for f in fields(PixelSACConfig)}
+        config = PixelSACConfig(**{k: v for k, v in state["config"].items() if k in known})
+        config.compile = False  # an evaluation agent never updates
+        agent = cls(state["pixel_shape"], state["proprio_dim"], state["act_dim"], config,
+                    device=device)
+        agent.encoder.load_state_dict(state["encoder"])
+        agent.target_encoder.load_state_dict(state["encoder"])
+        agent.actor.load_state_dict(state["actor"])
+        agent.critic.load_state_dict(state["critic"])
+        agent.target_critic.load_state_dict(state["critic"])
+        with torch.no_grad():
+            agent.log_alpha.copy_(state["log_alpha"])
+        return agent
