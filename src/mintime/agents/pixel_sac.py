@@ -162,26 +162,37 @@ def crop(
 
     Returns ``(B, C, h, w)`` float32 holding the pixel values unscaled (0..255 for uint8),
     in channels-last memory (``channels_last=True``) or contiguous NCHW. Image ``i`` is
-    ``pixels[i, :, top[i]:top[i] + h, left[i]:left[i] + w]``.
+    ``pixels[i, :, top[i]:top[i] + h, left[i]:left[i] + w]``. On CPU a loop of slice copies
+    (:func:`crop_by_copies`, measured faster there), elsewhere one gather (:func:`crop_by_gather`).
     """
+    if pixels.device.type == "cpu":
+        return crop_by_copies(pixels, top, left, crop_hw, channels_last)
+    return crop_by_gather(pixels, top, left, crop_hw, channels_last)
+
+
+def crop_by_copies(pixels, top, left, crop_hw, channels_last=True) -> torch.Tensor:
+    """:func:`crop` as ``B`` slice copies in the input dtype (into the output layout), then one
+    float conversion."""
     b, c = pixels.shape[:2]
     h, w = crop_hw
-    if pixels.device.type == "cpu":
-        # A loop of slice copies (uint8, into the output layout), then one float conversion:
-        # measured ~1.6x faster on CPU than one advanced-indexing gather.
-        tops, lefts = top.tolist(), left.tolist()
-        if channels_last:
-            out = torch.empty((b, h, w, c), dtype=pixels.dtype)
-            for i in range(b):
-                y, x = tops[i], lefts[i]
-                out[i].copy_(pixels[i, :, y : y + h, x : x + w].permute(1, 2, 0))
-            return out.float().permute(0, 3, 1, 2)
-        out = torch.empty((b, c, h, w), dtype=pixels.dtype)
+    tops, lefts = top.tolist(), left.tolist()
+    if channels_last:
+        out = torch.empty((b, h, w, c), dtype=pixels.dtype, device=pixels.device)
         for i in range(b):
             y, x = tops[i], lefts[i]
-            out[i].copy_(pixels[i, :, y : y + h, x : x + w])
-        return out.float()
-    # On an accelerator: one gather kernel instead of B small copies.
+            out[i].copy_(pixels[i, :, y : y + h, x : x + w].permute(1, 2, 0))
+        return out.float().permute(0, 3, 1, 2)
+    out = torch.empty((b, c, h, w), dtype=pixels.dtype, device=pixels.device)
+    for i in range(b):
+        y, x = tops[i], lefts[i]
+        out[i].copy_(pixels[i, :, y : y + h, x : x + w])
+    return out.float()
+
+
+def crop_by_gather(pixels, top, left, crop_hw, channels_last=True) -> torch.Tensor:
+    """:func:`crop` as one advanced-indexing gather (one kernel on an accelerator)."""
+    b = pixels.shape[0]
+    h, w = crop_hw
     rows = (top[:, None] + torch.arange(h, device=pixels.device))[:, :, None]  # (B, h, 1)
     cols = (left[:, None] + torch.arange(w, device=pixels.device))[:, None, :]  # (B, 1, w)
     batch = torch.arange(b, device=pixels.device)[:, None, None]
@@ -260,7 +271,10 @@ class PixelEncoder(nn.Module):
         self.convs = nn.ModuleList()
         c_in = in_channels
         for stride in strides:
-            conv = nn.Conv2d(c_in, channels, kernel, stride=stride, padding=padding)
+            # skip_init: nn.Conv2d's own init would draw from the global RNG.
+            conv = nn.utils.skip_init(
+                nn.Conv2d, c_in, channels, kernel, stride=stride, padding=padding
+            )
             fan_in = c_in * kernel * kernel
             _init_uniform_(conv.weight, fan_in, gen)
             _init_uniform_(conv.bias, fan_in, gen)
