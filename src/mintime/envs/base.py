@@ -9,6 +9,9 @@ time limits are the job of a formulation (`mintime.formulations`).
   a plain `reset()` draws a new goal.
 - `get_state()` / `set_state(state)` capture everything needed to continue the env exactly
   (physics, goal, random number generator), for checkpoints.
+- `goal_parameters()` / `set_goal_parameter(name, value)`: the goal's size or threshold, for a
+  curriculum (`mintime.curriculum`); a value set applies from the next reset that draws a new
+  goal (a goal-keeping reset keeps the goal, its size included).
 """
 
 from __future__ import annotations
@@ -17,6 +20,8 @@ from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
+
+from mintime.errors import UserError
 
 
 class GoalEnv(gym.Env):
@@ -43,6 +48,16 @@ class GoalEnv(gym.Env):
         """Restore a state returned by `get_state`."""
         raise NotImplementedError
 
+    def goal_parameters(self) -> dict[str, float]:
+        """The goal parameters this env takes (names of `mintime.curriculum.GOAL_PARAMETERS`),
+        with the values of the current goal."""
+        return {}
+
+    def set_goal_parameter(self, name: str, value: float) -> None:
+        """Give the goals drawn from the next reset on this `value` of goal parameter `name`
+        (a UserError if the env takes no such parameter or the value is out of range)."""
+        raise unknown_goal_parameter(self, name)
+
     def _info(self) -> dict[str, Any]:
         return {"goal_reached": self.goal_reached(), "goal_distance": self.goal_distance()}
 
@@ -58,3 +73,9 @@ def check_action(action: Any, shape: tuple[int, ...]) -> np.ndarray:
     if a.shape != shape:
         raise ValueError(f"action must have shape {shape}, got {a.shape}")
     return a
+
+
+def unknown_goal_parameter(env: GoalEnv, name: str) -> UserError:
+    """The error for a goal parameter `env` does not take."""
+    takes = ", ".join(env.goal_parameters()) or "none"
+    return UserError(f"{type(env).__name__} has no goal parameter {name!r} (it takes: {takes})")

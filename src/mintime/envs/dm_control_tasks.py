@@ -26,7 +26,13 @@ import numpy as np
 from dm_control.rl.control import Task
 from dm_control.suite import ball_in_cup, reacher
 
-from mintime.envs.base import GoalEnv, check_action, keep_goal_requested
+from mintime.envs.base import (
+    GoalEnv,
+    check_action,
+    keep_goal_requested,
+    unknown_goal_parameter,
+)
+from mintime.values import number
 
 # mj_getState signature covering everything mj_step reads: time, qpos, qvel, act,
 # warm-start accelerations, controls and applied forces. Restoring it continues bit-exactly.
@@ -136,6 +142,11 @@ class ReacherEnv(DMControlGoalEnv):
     Observation (float32, 6-D): joint positions, the finger-to-target vector, joint velocities.
     With `velocity_tolerance` set, the goal also needs |joint speed| <= tolerance per joint
     (Table 1: "termination upon reaching the goal with near-zero velocity").
+
+    Goal parameter `target_size` (a curriculum's): dm_control's `initialize_episode` writes the
+    task's target size into the model at every reset; a new size given by
+    `set_goal_parameter` is handed to the task at the next reset that draws a new goal, so a
+    goal-keeping reset keeps the target's size as well as its place.
     """
 
     def __init__(
@@ -163,6 +174,35 @@ class ReacherEnv(DMControlGoalEnv):
         self._geom_pos = model.geom_pos
         self._geom_size = model.geom_size
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(6,), dtype=np.float32)
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        if not (keep_goal_requested(options) and self._has_reset):
+            # A new goal takes the current target size. (dm_control's Reacher keeps it in
+            # `_target_size`, read by initialize_episode; it has no public setter.)
+            self.task._target_size = self.target_size
+        return super().reset(seed=seed, options=options)
+
+    def goal_parameters(self) -> dict[str, float]:
+        size = self._geom_size[self._target, 0] if self._has_reset else self.target_size
+        return {"target_size": float(size)}
+
+    def set_goal_parameter(self, name: str, value: float) -> None:
+        if name != "target_size":
+            raise unknown_goal_parameter(self, name)
+        self.target_size = number("target_size", value)
+
+    def get_state(self) -> dict[str, Any]:
+        return {**super().get_state(), "target_size": self.target_size,
+                "goal_target_size": float(self._geom_size[self._target, 0])}
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        super().set_state(state)
+        if "target_size" in state:  # states saved before the curriculum lack the sizes
+            self.target_size = state["target_size"]
+            self.task._target_size = state["goal_target_size"]
+            self._geom_size[self._target, 0] = state["goal_target_size"]
 
     def finger_to_target(self) -> np.ndarray:
         """Vector from the fingertip to the target centre in the arm's plane."""
