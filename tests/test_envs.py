@@ -13,7 +13,10 @@ from gymnasium.utils.env_checker import check_env
 import mintime
 from mintime.envs.dm_control_tasks import BallInCupEnv, ReacherEnv
 
-ENV_IDS = list(mintime.ENVS)
+# The pixel tasks (Dict observations, rendering) have their own tests in tests/test_visual.py.
+PIXEL_ENV_IDS = ("visual-reacher-easy", "visual-reacher-hard", "visual-ball-in-cup",
+                 "sim-visual-reacher")
+ENV_IDS = [env_id for env_id in mintime.ENVS if env_id not in PIXEL_ENV_IDS]
 FORMULATIONS = ["min-time", "guiding", "contact"]
 
 

@@ -50,6 +50,27 @@ def _ball_in_cup(**kwargs: Any) -> GoalEnv:
     return BallInCupEnv(**kwargs)
 
 
+def _visual_reacher(target_size: float) -> Callable[..., GoalEnv]:
+    def build(**kwargs: Any) -> GoalEnv:
+        from mintime.envs.visual import visual_reacher
+
+        return visual_reacher(target_size=target_size, **kwargs)
+
+    return build
+
+
+def _visual_ball_in_cup(**kwargs: Any) -> GoalEnv:
+    from mintime.envs.visual import visual_ball_in_cup
+
+    return visual_ball_in_cup(**kwargs)
+
+
+def _sim_visual_reacher(**kwargs: Any) -> GoalEnv:
+    from mintime.envs.sim_visual_reacher import SimVisualReacherEnv
+
+    return SimVisualReacherEnv(**kwargs)
+
+
 def _dot_reacher(**kwargs: Any) -> GoalEnv:
     from mintime.envs.dot_reacher import DotReacherEnv
 
@@ -60,6 +81,9 @@ def _dot_reacher(**kwargs: Any) -> GoalEnv:
 # (0.5, 1.2) rad/s per joint is rounded from the bounds in the paper's released code. The
 # guiding and contact formulations reward being in the target, so they use no bound.
 _REACHER_MIN_TIME = {"min-time": {"velocity_tolerance": (0.5, 1.2)}}
+
+_VISUAL_REACHER_OPTIONS = {"image_size": (100, 100), "frame_stack": 3,
+                           "velocity_tolerance": None, "render_mode": None}
 
 ENVS: dict[str, EnvSpec] = {
     spec.id: spec
@@ -90,6 +114,29 @@ ENVS: dict[str, EnvSpec] = {
             "dot-reacher-hard", "mintime/DotReacherHard-v0",
             "point mass to the origin, tolerances 0.1 / 0.05 (pure NumPy)",
             _dot_reacher, {"pos_tolerance": 0.1, "vel_tolerance": 0.05},
+        ),
+        # Pixel tasks (mintime.envs.visual): Dict observations {"pixels", "proprio"}.
+        EnvSpec(
+            "visual-reacher-easy", "mintime/VisualReacherEasy-v0",
+            "reacher-easy from a top-down camera: 3 stacked frames + joint velocities",
+            _visual_reacher(0.05), _VISUAL_REACHER_OPTIONS, _REACHER_MIN_TIME,
+        ),
+        EnvSpec(
+            "visual-reacher-hard", "mintime/VisualReacherHard-v0",
+            "reacher-hard from a top-down camera: 3 stacked frames + joint velocities",
+            _visual_reacher(0.015), _VISUAL_REACHER_OPTIONS, _REACHER_MIN_TIME,
+        ),
+        EnvSpec(
+            "visual-ball-in-cup", "mintime/VisualBallInCup-v0",
+            "ball-in-cup from the side: 3 stacked frames + cup and ball velocities",
+            _visual_ball_in_cup, {"image_size": (84, 120), "frame_stack": 3, "render_mode": None},
+        ),
+        EnvSpec(
+            "sim-visual-reacher", "mintime/SimVisualReacher-v0",
+            "3-joint arm, wrist camera, red target on a monitor; goal: red covers goal_fraction",
+            _sim_visual_reacher,
+            {"image_size": (90, 120), "frame_stack": 3, "goal_fraction": 0.1,
+             "target_size": 0.03, "render_mode": None},
         ),
     ]
 }
