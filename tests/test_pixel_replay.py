@@ -167,6 +167,29 @@ def test_ring_wraparound_never_samples_overwritten_frames() -> None:
             assert buf._oldest[tail].min() > buf._frames_written - 1 - frame_capacity
 
 
+@pytest.mark.parametrize("seed", range(6))
+def test_random_episode_structure_and_ring_sizes(seed) -> None:
+    """Random episode lengths, still frames and ring sizes: every valid transition is intact,
+    the valid ones are the newest, and the frame ring holds all of their frames."""
+    rng = np.random.default_rng(seed)
+    capacity, frame_capacity = int(rng.integers(3, 16)), int(rng.integers(12, 40))
+    buf = PixelReplayBuffer(capacity, obs_space(), ACT_SPACE, seed=seed,
+                            frame_capacity=frame_capacity)
+    env = StackingEnv(episode=1, still_every=int(rng.integers(0, 4)))
+    obs, inserted, start = None, {}, 0
+    while start < 300:
+        env.episode = int(rng.integers(1, 8))  # the current episode's length changes at random
+        steps = int(rng.integers(1, 12))
+        new, obs = run(buf, env, steps, start=start, obs=obs)
+        inserted.update(new)
+        start += steps
+        ids = check_batch(buf.sample(4 * capacity + 20), inserted)
+        assert ids.max() == start - 1 and ids.min() >= start - len(buf)
+        assert 1 <= len(buf) <= capacity
+        tail = np.arange(buf._tail, buf._tail + len(buf)) % buf.capacity
+        assert buf._oldest[tail].min() >= buf._frames_written - frame_capacity
+
+
 def test_frames_limit_the_size_when_episodes_are_short() -> None:
     # Episodes of 1 step take 2 frames per transition: 16 frames hold 8 transitions.
     buf = PixelReplayBuffer(10, obs_space(), ACT_SPACE, frame_capacity=16)
