@@ -192,6 +192,8 @@ def a3_reward(mask: np.ndarray, scale: float = A3_SCALE,
     if mask.ndim < 2:
         raise ValueError(f"expected a mask of shape (..., H, W), got {mask.shape}")
     h, w = mask.shape[-2:]
-    weighted = np.tensordot(mask, centre_weights(h, w), axes=([-2, -1], [0, 1]))
+    # An elementwise product and sum (~10 us at 90 x 120). Not tensordot / a BLAS dot: with a
+    # bool mask or a busy machine those took milliseconds.
+    weighted = (mask * centre_weights(h, w)).sum(axis=(-2, -1))
     reward = np.clip(scale * weighted / (h * w), 0.0, max_reward)
     return float(reward) if reward.ndim == 0 else reward
