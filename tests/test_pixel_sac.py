@@ -12,6 +12,8 @@ import torch
 from gymnasium import spaces
 
 from mintime.agents.pixel_sac import (
+    FUSED_CONV_RELU,
+    PixelEncoder,
     PixelSAC,
     PixelSACConfig,
     centre_offsets,
@@ -416,6 +418,30 @@ def test_channels_last_and_nchw_agents_compute_the_same() -> None:
     ma, mb = a.update(batch), b.update(batch)
     for key in METRIC_KEYS:
         torch.testing.assert_close(ma[key], mb[key], rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.skipif(not FUSED_CONV_RELU, reason="this torch has no oneDNN fused convolution")
+@pytest.mark.parametrize("channels_last", [True, False])
+def test_fused_conv_relu_equals_the_plain_ops(channels_last) -> None:
+    encoder = PixelEncoder(9, (40, 40), 8, (2, 2, 2, 1), 3, 0, torch.Generator().manual_seed(0))
+    fmt = torch.channels_last if channels_last else torch.contiguous_format
+    encoder.to(memory_format=fmt)
+    images = (torch.rand(5, 9, 40, 40) * 255).contiguous(memory_format=fmt)
+    results = []
+    for fused in (True, False):
+        encoder.fused = fused
+        out = encoder(images)
+        weights = torch.arange(out.numel(), dtype=torch.float32).reshape(out.shape)
+        grads = torch.autograd.grad((out * weights).sum(), list(encoder.parameters()))
+        with torch.inference_mode():
+            acting = encoder(images)
+        results.append((out.detach(), grads, acting))
+    (out_f, grads_f, act_f), (out_p, grads_p, act_p) = results
+    torch.testing.assert_close(out_f, out_p)
+    torch.testing.assert_close(act_f, act_p)
+    for a, b in zip(grads_f, grads_p, strict=True):
+        torch.testing.assert_close(a, b)
+        assert a.abs().sum() > 0
 
 
 # ------------------------------------------------------------------------------ determinism, state

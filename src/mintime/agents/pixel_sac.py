@@ -243,6 +243,41 @@ def spatial_softmax(features: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
     return keypoints.reshape(b, 2 * c)
 
 
+# oneDNN's convolution with the ReLU fused in (CPU builds with MKL-DNN; what inductor uses).
+_fused_conv = getattr(torch.ops.mkldnn, "_convolution_pointwise", None)
+FUSED_CONV_RELU = _fused_conv is not None and torch.backends.mkldnn.is_available()
+
+
+def _conv_relu_fused(x, weight, bias, stride: int, padding: int) -> torch.Tensor:
+    return _fused_conv(
+        x, weight, bias, [padding, padding], [stride, stride], [1, 1], 1, "relu", [], ""
+    )
+
+
+class _ConvReLU(torch.autograd.Function):
+    """``relu(conv2d(x, weight, bias))`` in one fused oneDNN kernel, with the pair's backward:
+    the ReLU mask, then ``convolution_backward`` computing only the gradients autograd needs
+    (the first layer needs none for its input). Saves a pass over every conv output."""
+
+    @staticmethod
+    def forward(ctx, x, weight, bias, stride: int, padding: int):
+        y = _conv_relu_fused(x, weight, bias, stride, padding)
+        ctx.save_for_backward(x, weight, y)
+        ctx.stride, ctx.padding = stride, padding
+        return y
+
+    @staticmethod
+    def backward(ctx, grad_y):
+        x, weight, y = ctx.saved_tensors
+        grad_z = torch.ops.aten.threshold_backward(grad_y, y, 0)
+        s, p = ctx.stride, ctx.padding
+        grad_x, grad_w, grad_b = torch.ops.aten.convolution_backward(
+            grad_z, x, weight, [weight.shape[0]], [s, s], [p, p], [1, 1], False, [0, 0], 1,
+            list(ctx.needs_input_grad[:3]),
+        )
+        return grad_x, grad_w, grad_b, None, None
+
+
 class PixelEncoder(nn.Module):
     """Convolutions + ReLU + spatial softmax: images ``(B, C, h, w)`` -> keypoints ``(B, 2K)``.
 
@@ -282,15 +317,24 @@ class PixelEncoder(nn.Module):
             c_in = channels
         self.out_hw = out_hw
         self.feature_dim = 2 * channels
+        self.fused = FUSED_CONV_RELU  # fused conv + ReLU on CPU (set False for the plain ops)
         self.register_buffer("grid", keypoint_grid(*out_hw), persistent=False)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
+        fused = self.fused and images.device.type == "cpu"
+        grad = torch.is_grad_enabled() and any(p.requires_grad for p in self.parameters())
         h = images
         for i, conv in enumerate(self.convs):
             weight = conv.weight * (1.0 / 255.0) if i == 0 else conv.weight
-            # In-place ReLU is safe under autograd: a convolution's backward needs its input,
-            # not its output.
-            h = F.conv2d(h, weight, conv.bias, conv.stride, conv.padding).relu_()
+            stride, padding = conv.stride[0], conv.padding[0]
+            if fused and grad:
+                h = _ConvReLU.apply(h, weight, conv.bias, stride, padding)
+            elif fused:
+                h = _conv_relu_fused(h, weight, conv.bias, stride, padding)
+            else:
+                # In-place ReLU is safe under autograd: a convolution's backward needs its
+                # input, not its output.
+                h = F.conv2d(h, weight, conv.bias, conv.stride, conv.padding).relu_()
         return spatial_softmax(h, self.grid)
 
 
