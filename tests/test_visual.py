@@ -316,3 +316,15 @@ def test_sim_visual_reacher_same_seed_same_episode():
 
     np.testing.assert_array_equal(run(7), run(7))
     assert not np.array_equal(run(7)[0], run(8)[0])
+
+
+def test_target_hits_of_a_visual_task_are_its_state_tasks():
+    """Same physics, seeds and goal test: `mintime hits` on reacher-easy (the fast path) gives
+    visual-reacher-easy's counts."""
+    from mintime.hits import count_one
+
+    options = {"velocity_tolerance": None}
+    visual = count_one("visual-reacher-easy", time_limit=25, seed=3, steps=400,
+                       env_kwargs={"image_size": (8, 8), **options})
+    state = count_one("reacher-easy", time_limit=25, seed=3, steps=400, env_kwargs=options)
+    assert visual == state and visual[0] > 0

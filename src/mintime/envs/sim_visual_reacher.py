@@ -10,9 +10,9 @@ robot.
 The scene (`MODEL_XML`, mintime's own model):
 
 - A monitor whose dark screen (a faint grid, so that motion shows) spans x in [-0.3, 0.3] m
-  and z in [0.17, 0.53] m, in the plane y = 0.41 facing the arm. The target is a red disc of radius `target_size` on the screen
-  (emissive, as a drawn image is: lighting does not change its colour), its centre uniform on
-  the screen with the whole disc on it.
+  and z in [0.17, 0.53] m, in the plane y = 0.41 facing the arm. The target is a red disc of
+  radius `target_size` on the screen (emissive, as a drawn image is: lighting does not change
+  its colour), its centre uniform on the screen with the whole disc on it.
 - The arm stands at (0, 0, 0.35): `pan` (about z, +-0.7 rad), `shoulder` and `elbow` (pitch,
   about x, +-0.6 and +-1.2 rad); an upper arm of 0.2 m and a forearm of 0.15 m along +y. The
   wrist camera (vertical field of view 60 degrees) looks along the forearm; stretched straight
@@ -29,10 +29,11 @@ Observation: ``pixels`` (3 stacked frames, channel-first uint8, default 90 x 120
 4:3) and ``proprio`` (float32: the joint positions, then the joint velocities). Adding the
 previous action to the agent's input, as the paper does for robot tasks, is the agent's job.
 
-Goal: `MaskGoal(RED_HSV, goal_fraction)` on the newest frame. The default goal_fraction, 0.1,
-asks for the camera pointed at the target from about 0.13 m or closer (the disc covers ~3% of
-the image when centred at full stretch); see docs/pixels.md for how often an untrained policy
-reaches it. `info["mask_fraction"]` is the red share, `info["image_reward"]` Appendix A.3's
+Goal: `MaskGoal(RED_HSV, goal_fraction)` on the newest frame. A centred disc of radius r seen
+from D metres covers pi r^2 / (1.78 D^2) of the image (the view is 2 D tan 30 deg high, 4/3 as
+wide): for r = 0.03, 0.0016 / D^2, which is 10% at D = 0.126 m and 44% at full stretch
+(0.06 m). The default goal_fraction, 0.1, asks for the camera aimed at the target from about
+0.13 m or closer; docs/pixels.md reports how often an untrained policy reaches it. `info["mask_fraction"]` is the red share, `info["image_reward"]` Appendix A.3's
 guiding reward of the red mask (0..4), and ``info["goal_distance"] = 1 - image_reward / 4``, so
 the guiding formulation's reward (-goal_distance off the goal) is the A.3 reward shifted and
 scaled.
@@ -44,7 +45,7 @@ target (its place, its radius and the goal fraction in effect).
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import mujoco
@@ -135,16 +136,19 @@ class SimVisualReacherEnv(PixelGoalEnv):
     a value set applies from the next new goal.
     """
 
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"],
+                                          "render_fps": round(1 / CONTROL_TIMESTEP)}
+
     def __init__(self, image_size: Any = IMAGE_SIZE, frame_stack: int = FRAME_STACK,
                  goal_fraction: float = 0.1, target_size: float = 0.03,
                  seed: int | None = None, render_mode: str | None = None) -> None:
+        height, width = image_size_option(image_size)
         self.model = mujoco.MjModel.from_xml_string(MODEL_XML)
         self.data = mujoco.MjData(self.model)
         self._target = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, "target")
         self._low = self.model.jnt_range[:, 0].copy()
         self._high = self.model.jnt_range[:, 1].copy()
         self._n_joints = self.model.nq
-        height, width = image_size_option(image_size)
         camera = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, "wrist")
         # The target is the scene: its disc gets 32 facets (a 12-gon would show up close).
         super().__init__(self.model, camera, (height, width), frame_stack,

@@ -361,6 +361,7 @@ def visual_reacher(target_size: float, image_size: Any = REACHER_IMAGE_SIZE,
     """dm_control's reacher from a top-down camera; proprio: the two joint velocities."""
     from mintime.envs.dm_control_tasks import ReacherEnv
 
+    image_size = image_size_option(image_size)  # checked before building anything
     task = ReacherEnv(target_size=target_size, velocity_tolerance=velocity_tolerance, seed=seed)
     # ReacherEnv's observation: qpos (0:2), finger-to-target (2:4), qvel (4:6).
     return VisualTaskEnv(task, REACHER_CAMERA, image_size, slice(4, 6), frame_stack,
@@ -373,6 +374,7 @@ def visual_ball_in_cup(image_size: Any = BALL_IN_CUP_IMAGE_SIZE, frame_stack: in
     """dm_control's ball-in-cup from the side; proprio: cup and ball velocities (x, z each)."""
     from mintime.envs.dm_control_tasks import BallInCupEnv
 
+    image_size = image_size_option(image_size)
     task = BallInCupEnv(seed=seed)
     # BallInCupEnv's observation: qpos (0:4), qvel (4:8).
     return VisualTaskEnv(task, BALL_IN_CUP_CAMERA, image_size, slice(4, 8), frame_stack,
