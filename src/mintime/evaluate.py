@@ -21,6 +21,7 @@ dm_control tasks), with one batched actor forward per step, so the paper's size 
 from __future__ import annotations
 
 import argparse
+import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -328,6 +329,10 @@ def write_evaluation(run_dir: str | Path, snapshots: list[int] | None = None, ep
         say(f"  steps on goal  {m:9.1f}  95% CI [{lo:.1f}, {hi:.1f}]")
     path = run.path / "evaluation.csv"
     atomic_write_text(path, "\n".join(lines) + "\n")
+    # What produced it, so a rerun of the same protocol can be recognised (mintime reproduce).
+    protocol = {"episodes": episodes, "episode_steps": episode_steps, "seed": seed,
+                "snapshots": list(chosen)}
+    atomic_write_text(run.path / "evaluation.json", json.dumps(protocol) + "\n")
     say(f"wrote {path}")
     return path
 

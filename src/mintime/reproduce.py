@@ -34,6 +34,7 @@ look; the evaluation and the hit protocol keep their sizes.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
 import platform
@@ -131,26 +132,54 @@ def _sweep(settings: Settings, env: str, base: dict[str, Any], grid: dict[str, l
     return done, failures
 
 
-def _final_evaluation(settings: Settings, runs: Sequence[Path]) -> None:
-    """Steps to goal / on goal of each run's final policy, unless evaluation.csv already
-    holds this protocol for its newest snapshot (a rerun resumes)."""
-    from mintime.evaluate import write_evaluation
-    from mintime.rundir import RunDir, read_csv
+def _final_evaluation(settings: Settings, runs: Sequence[Path]) -> list[str]:
+    """Steps to goal / on goal of each run's final policy, `workers` runs at a time in their
+    own processes, unless its evaluation.json already records this protocol for its newest
+    snapshot (a rerun resumes). Returns the runs that could not be evaluated."""
+    import concurrent.futures
+    import json
+    import multiprocessing
 
-    threads = settings.workers or os.cpu_count() or 1
+    from mintime.rundir import RunDir
+
+    protocol = {"episodes": settings.final_episodes, "episode_steps": settings.final_steps,
+                "seed": 0}
+    todo = []
     for run in runs:
         newest = RunDir.open(run).snapshot_steps()[-1]
-        path = run / "evaluation.csv"
-        if path.is_file():
-            rows = read_csv(path)
-            if (len(rows) == settings.final_episodes
-                    and {r["snapshot_step"] for r in rows} == {str(newest)}):
-                continue
-        if not settings.quiet:
-            print(f"evaluating {run.parent.name}/{run.name}: {settings.final_episodes} episodes "
-                  f"x {settings.final_steps:,} steps", file=sys.stderr)
-        write_evaluation(run, [newest], settings.final_episodes, settings.final_steps, seed=0,
-                         threads=threads, echo=False)
+        record = run / "evaluation.json"
+        if record.is_file() and (run / "evaluation.csv").is_file():
+            with contextlib.suppress(ValueError):
+                if json.loads(record.read_text()) == {**protocol, "snapshots": [newest]}:
+                    continue
+        todo.append((run, newest))
+    if not todo:
+        return []
+    if not settings.quiet:
+        print(f"evaluating {len(todo)} final policies: {settings.final_episodes} episodes x "
+              f"{settings.final_steps:,} steps each", file=sys.stderr)
+    failures = []
+    workers = min(settings.workers or os.cpu_count() or 1, len(todo))
+    with concurrent.futures.ProcessPoolExecutor(
+            workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        jobs = {pool.submit(_evaluate_one, run, newest, protocol): run for run, newest in todo}
+        for job in concurrent.futures.as_completed(jobs):
+            try:
+                job.result()
+            except (UserError, OSError) as error:
+                failures.append(f"{jobs[job].name}: final evaluation failed ({error})")
+    return failures
+
+
+def _evaluate_one(run: Path, snapshot: int, protocol: dict[str, int]) -> None:
+    """One final evaluation in a worker process: physics and actor on one thread each."""
+    import torch
+
+    from mintime.evaluate import write_evaluation
+
+    torch.set_num_threads(1)
+    write_evaluation(run, [snapshot], protocol["episodes"], protocol["episode_steps"],
+                     seed=protocol["seed"], threads=1, echo=False)
 
 
 def _by(runs: Sequence[Path], field: str) -> dict[str, list[Path]]:
@@ -176,7 +205,7 @@ def formulations_study(settings: Settings) -> list[Section]:
                 "save_every": max(every, steps // 4), "checkpoint_every": min(10_000, every)}
         runs, failed = _sweep(settings, env, base, {"formulation": list(FORMULATIONS),
                                                     "seed": list(range(settings.seeds))})
-        _final_evaluation(settings, runs)
+        failed += _final_evaluation(settings, runs)
         all_runs += runs
         failures += failed
         sizes.append(f"| {env} | {steps:,} | {len(FORMULATIONS)} x {settings.seeds} | "
