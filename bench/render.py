@@ -195,6 +195,61 @@ def time_render_only(env_id: str, n: int) -> float:
     return rate
 
 
+def ablation(env_id: str, n: int, rounds: int) -> None:
+    """Render-only frames/s of mintime's renderer with one of its choices undone at a time."""
+    import mujoco
+
+    env = mintime.make(env_id, seed=0).unwrapped
+    env.reset()
+    model, data = env.renderer._renderer.model, env._data()
+    height, width = env.image_size
+    camera = env.renderer.camera
+
+    def make(offsize=None, slices=12, stacks=6, samples=None, flags_on=False):
+        visual, quality = model.vis.global_, model.vis.quality
+        saved = (visual.offwidth, visual.offheight, quality.offsamples)
+        if samples is not None:
+            quality.offsamples = samples
+        renderer = SceneRenderer(model, height, width, camera, slices, stacks)
+        if offsize is not None:  # a second renderer whose framebuffer is the model's default
+            renderer.close()
+            quality.numslices, quality.numstacks = slices, stacks
+            visual.offwidth, visual.offheight = offsize
+            renderer._renderer = mujoco.Renderer(model, height, width)
+            for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
+                         mujoco.mjtRndFlag.mjRND_SKYBOX, mujoco.mjtRndFlag.mjRND_FOG,
+                         mujoco.mjtRndFlag.mjRND_HAZE):
+                renderer._renderer.scene.flags[flag] = 0
+            quality.numslices, quality.numstacks = 28, 16
+        visual.offwidth, visual.offheight, quality.offsamples = saved
+        if flags_on:
+            for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
+                         mujoco.mjtRndFlag.mjRND_SKYBOX):
+                renderer._renderer.scene.flags[flag] = 1
+        return renderer
+
+    variants = {
+        "mintime's renderer": {},
+        "framebuffer 640x480": {"offsize": (640, 480)},
+        "primitives 28x16": {"slices": 28, "stacks": 16},
+        "no multisampling": {"samples": 0},
+        "shadows+reflection+skybox on": {"flags_on": True},
+    }
+    renderers = {name: make(**kw) for name, kw in variants.items()}
+    best = dict.fromkeys(variants, 0.0)
+    for _ in range(rounds):
+        for name, renderer in renderers.items():
+            renderer.render(data)
+            start = time.perf_counter()
+            for _ in range(n):
+                renderer.render(data)
+            best[name] = max(best[name], n / (time.perf_counter() - start))
+    print(f"\nrender-only frames/s, {env_id} {height}x{width}, one choice undone at a time:")
+    for name, fps in best.items():
+        print(f"  {name:<30} {fps:>8,.0f}")
+    env.close()
+
+
 def main() -> None:
     import mujoco
 
@@ -203,6 +258,8 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--envs", default="visual-reacher-easy,visual-ball-in-cup,"
                                           "sim-visual-reacher")
+    parser.add_argument("--ablation", action="store_true",
+                        help="also: what each rendering choice buys (render-only frames/s)")
     args = parser.parse_args()
 
     print(f"{'task':<20} {'image HxW':>9} {'dm_control':>11} {'mintime':>9} {'no MSAA':>9} "
@@ -236,6 +293,9 @@ def main() -> None:
           "0..255)")
     print(f"MuJoCo {mujoco.__version__}, MUJOCO_GL=egl; timings: best of {args.rounds} rounds "
           f"of {args.steps} steps")
+    if args.ablation:
+        for env_id in args.envs.split(","):
+            ablation(env_id, args.steps, args.rounds)
 
 
 if __name__ == "__main__":

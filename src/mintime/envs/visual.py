@@ -13,8 +13,9 @@ camera instead of their state vector. The observation is a Gymnasium `Dict`:
 
 Rendering is the cost of learning from pixels on a CPU, so each env owns one `SceneRenderer`
 (one MuJoCo GL context, reused for every frame, with an offscreen buffer the size of the image)
-and draws only what the task needs: no shadows, reflections, skybox, fog or haze, and a camera
-that frames the region of the scene where the task happens (`TaskCamera`). `bench/render.py`
+and draws only what the task needs: no shadows, reflections, skybox, fog or haze, coarser
+primitives, and a camera that frames the region of the scene where the task happens
+(`TaskCamera`). `bench/render.py`
 compares its speed with dm_control's `physics.render`.
 
 Default image sizes (H, W), set with the env option ``image_size=(H, W)``:
@@ -25,11 +26,11 @@ Default image sizes (H, W), set with the env option ``image_size=(H, W)``:
 - ball-in-cup: (84, 120), a side view of x in [-0.6, 0.6] m, z in [0, 0.85] m: the ground's
   width, and the heights the cup (its body moves within z 0.28..0.81) and ball reach.
 
-MuJoCo picks its GL backend when it is first imported; `mintime.envs` (imported before this
-module) makes it EGL on a Linux machine without a display unless MUJOCO_GL says otherwise.
-
 Another size keeps the framed region whole (the camera backs off until both its width and its
 height fit), so the scale in pixels per metre follows the image size.
+
+MuJoCo picks its GL backend when it is first imported; `mintime.envs` (imported before this
+module) makes it EGL on a Linux machine without a display unless MUJOCO_GL says otherwise.
 """
 
 from __future__ import annotations
@@ -109,18 +110,20 @@ class SceneRenderer:
     """One camera of a MuJoCo model rendered to RGB uint8 (H, W, 3), fast on a CPU.
 
     One `mujoco.Renderer` (GL context, MjrContext, scene) is made once and reused for every
-    frame. What costs time on Mesa's CPU rasteriser and adds nothing at ~100 px is left out:
+    frame. What costs time on Mesa's CPU rasteriser and adds nothing at ~100 px is left out
+    (render-only speed-ups measured by ``python bench/render.py --ablation``):
 
-    - the scene's shadows, reflections, skybox, fog and haze (mjvScene flags);
-    - an offscreen framebuffer larger than the image (the model's 640 x 480 default would be
-      cleared and resolved every frame for nothing): it is made the image's size;
+    - the scene's shadows, reflections, skybox, fog and haze (mjvScene flags): 7-17x;
     - finely tessellated primitives: spheres, capsules and cylinders are built with `slices`
-      x `stacks` = 12 x 6 facets instead of MuJoCo's 28 x 16 (ball-in-cup's string alone is 28
-      capsules). At 100 px the images look the same; ball-in-cup renders 3x faster.
+      x `stacks` = 12 x 6 facets instead of MuJoCo's 28 x 16: 2.4x on reacher, 5.8x on
+      ball-in-cup, whose slack string alone is drawn as 28 capsules. At 100 px the images
+      look the same;
+    - an offscreen framebuffer larger than the image (the model's 640 x 480): it is made the
+      image's size (~10%).
 
     Multisampling (the model's `offsamples`, 4 in dm_control's tasks) is kept: it costs about
-    2.5x but gives the small targets smooth, sub-pixel edges. The model is left as it was
-    found (the settings above only shape the GL context made here).
+    2x but gives the small targets smooth, sub-pixel edges. The model is left as it was found
+    (the settings above only shape the GL context made here).
     """
 
     def __init__(self, model: mujoco.MjModel, height: int, width: int,
