@@ -70,6 +70,17 @@ def test_rgb_to_hsv_known_values():
     np.testing.assert_array_equal(rgb_to_hsv(rgb), expected)
 
 
+def test_rgb_to_hsv_agrees_with_colorsys():
+    import colorsys
+
+    rgb = np.random.default_rng(0).integers(0, 256, size=(1, 3000, 3), dtype=np.uint8)
+    hsv = rgb_to_hsv(rgb)[0].astype(int)
+    for (r, g, b), (h, s, v) in zip(rgb[0], hsv, strict=True):
+        eh, es, ev = colorsys.rgb_to_hsv(r / 255, g / 255, b / 255)
+        assert min(abs(h - eh * 180), 180 - abs(h - eh * 180)) <= 0.5 + 1e-9
+        assert abs(s - es * 255) <= 0.5 + 1e-9 and v == round(ev * 255)
+
+
 def test_red_hsv_range_wraps_around_hue_zero():
     colours = np.array([[
         [255, 0, 0],     # hue 0: red

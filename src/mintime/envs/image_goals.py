@@ -105,13 +105,15 @@ def rgb_to_hsv(image: np.ndarray) -> np.ndarray:
     r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
     v = rgb.max(axis=-1)
     delta = v - rgb.min(axis=-1)
-    safe = np.maximum(delta, 1)
-    hue = np.where(v == r, 60.0 * (g - b) / safe,
-                   np.where(v == g, 120.0 + 60.0 * (b - r) / safe, 240.0 + 60.0 * (r - g) / safe))
-    hue = np.where(delta == 0, 0.0, hue) % 360.0
+    # Hue in degrees: 60 (g - b) / delta if red is largest, 120 + 60 (b - r) / delta if green,
+    # 240 + 60 (r - g) / delta if blue (the first of them on ties, as OpenCV); 0 if grey.
+    red_max, green_max = v == r, v == g
+    numerator = np.where(red_max, g - b, np.where(green_max, b - r, r - g))
+    offset = np.where(red_max, 0.0, np.where(green_max, 120.0, 240.0))
+    hue = (offset + 60.0 * numerator / np.maximum(delta, 1)) % 360.0
     out = np.empty(image.shape, dtype=np.uint8)
     out[..., 0] = np.rint(hue / 2.0).astype(np.int32) % 180
-    out[..., 1] = np.rint(np.where(v == 0, 0.0, 255.0 * delta / np.maximum(v, 1)))
+    out[..., 1] = np.rint(255.0 * delta / np.maximum(v, 1))
     out[..., 2] = v
     return out
 
