@@ -33,10 +33,11 @@ Goal: `MaskGoal(RED_HSV, goal_fraction)` on the newest frame. A centred disc of 
 from D metres covers pi r^2 / (1.78 D^2) of the image (the view is 2 D tan 30 deg high, 4/3 as
 wide): for r = 0.03, 0.0016 / D^2, which is 10% at D = 0.126 m and 44% at full stretch
 (0.06 m). The default goal_fraction, 0.1, asks for the camera aimed at the target from about
-0.13 m or closer; docs/pixels.md reports how often an untrained policy reaches it. `info["mask_fraction"]` is the red share, `info["image_reward"]` Appendix A.3's
-guiding reward of the red mask (0..4), and ``info["goal_distance"] = 1 - image_reward / 4``, so
-the guiding formulation's reward (-goal_distance off the goal) is the A.3 reward shifted and
-scaled.
+0.13 m or closer; docs/pixels.md reports how often an untrained policy reaches it.
+
+`info["mask_fraction"]` is the red share, `info["image_reward"]` Appendix A.3's guiding reward
+of the red mask (0..4), and ``info["goal_distance"] = 1 - image_reward / 4``, so the guiding
+formulation's reward (-goal_distance off the goal) is the A.3 reward shifted and scaled.
 
 Resets: the arm starts at joint positions uniform in +-(0.5, 0.4, 0.8) rad, redrawn (up to 100
 times) while it would start on the goal. A goal-keeping reset redraws the arm and keeps the
