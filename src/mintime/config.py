@@ -62,6 +62,12 @@ class TrainConfig(SACConfig):
     #: (`eval.csv`); 0: never.
     eval_every: int = 0
     eval_episodes: int = 10
+    #: A goal-size curriculum (Sec. 6), `NAME:START-END@STEPS`, e.g. `target_size:0.05-0.015@200000`
+    #: (see `mintime.curriculum`); None: none.
+    curriculum: str | None = None
+    #: Pixel tasks (PixelSAC, Appendix A.2): pixels cropped off every side of the rendered image
+    #: (random crops in updates, the centre when acting).
+    crop_pad: int = 4
     device: str = "auto"
     # The diagnostic behind --time-limit auto (fewer seeds than `mintime hits`' 30).
     hits_seeds: int = 5
@@ -87,6 +93,12 @@ class TrainConfig(SACConfig):
         if self.eval_every < 0:
             raise UserError(f"eval_every must be non-negative (0: no evaluation), got "
                             f"{self.eval_every}")
+        if self.curriculum is not None:
+            from mintime.curriculum import parse_curriculum
+
+            parse_curriculum(self.curriculum)  # a UserError naming what is wrong
+        if self.crop_pad < 0:
+            raise UserError(f"crop_pad must be non-negative, got {self.crop_pad}")
         if self.eval_episodes <= 0:
             raise UserError(f"eval_episodes must be positive, got {self.eval_episodes}")
         if self.warmup < 0:
@@ -103,6 +115,13 @@ class TrainConfig(SACConfig):
 
     def sac_config(self) -> SACConfig:
         return SACConfig(**{f.name: getattr(self, f.name) for f in fields(SACConfig)})
+
+    def pixel_sac_config(self) -> Any:
+        """The PixelSACConfig of a pixel task: the SAC fields plus `crop_pad`."""
+        from mintime.agents.pixel_sac import PixelSACConfig
+
+        sac = {f.name: getattr(self, f.name) for f in fields(SACConfig)}
+        return PixelSACConfig(**sac, crop_pad=self.crop_pad)
 
     # -- files -----------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:

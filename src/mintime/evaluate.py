@@ -28,6 +28,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from mintime.envs.batched import put, take
 from mintime.errors import UserError
 from mintime.values import parse_integer
 
@@ -109,7 +110,8 @@ def minimum_time_rollout(policy: Policy, batch: Any, time_limit: int, reset_pena
     reached = np.zeros(n, dtype=bool)
     live = np.arange(n)
     while live.size:
-        obs[live], hit, _ = batch.step(policy.act(obs[live], deterministic=True), live)
+        new_obs, hit, _ = batch.step(policy.act(take(obs, live), deterministic=True), live)
+        put(obs, live, new_obs)
         env_steps[live] += 1
         sub_steps[live] += 1
         reached[live] = hit
@@ -118,7 +120,7 @@ def minimum_time_rollout(policy: Policy, batch: Any, time_limit: int, reset_pena
         over = env_steps[live] >= cap
         restart = live[timed_out & ~over]
         if restart.size:
-            obs[restart] = batch.reset(restart, keep_goal=True)
+            put(obs, restart, batch.reset(restart, keep_goal=True))
             sub_steps[restart] = 0
         live = live[~hit & ~over]
     returns = -(env_steps + reset_penalty * timeouts).astype(np.float64)
@@ -285,6 +287,10 @@ def load_policy(path: Path) -> Any:
 
     try:
         state = torch.load(path, map_location="cpu", weights_only=False)
+        if state.get("agent") == "PixelSAC":
+            from mintime.agents.pixel_sac import PixelSAC
+
+            return PixelSAC.from_policy_state_dict(state["policy"])
         return SAC.from_policy_state_dict(state["policy"])
     except (OSError, RuntimeError, KeyError, EOFError, TypeError) as error:
         raise UserError(f"{path}: not a readable snapshot ({error})") from None

@@ -30,6 +30,7 @@ import torch
 import mintime
 from mintime.agents.sac import SAC
 from mintime.config import TrainConfig
+from mintime.curriculum import parse_curriculum
 from mintime.errors import UserError
 from mintime.evaluate import EVAL_COLUMNS, cross_evaluate, run_limits
 from mintime.plots import learning_curve
@@ -41,9 +42,35 @@ EPISODE_COLUMNS = ("step", "env_steps", "episode", "return", "length", "timeouts
                    "steps_to_goal", "steps_on_goal")
 METRIC_KEYS = ("critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q_mean")
 METRIC_COLUMNS = ("step", "env_steps", "updates", "episodes", *METRIC_KEYS,
-                  "return_recent", "steps_per_second", "updates_per_second", "wall_time")
+                  "return_recent", "steps_per_second", "updates_per_second", "wall_time",
+                  "goal_parameter")
 #: Episodes in the "recent" window of the progress bar, metrics and the summary.
 RECENT_EPISODES = 20
+
+
+def make_learner(config: TrainConfig, env: Any, seed: dict[str, int], device: torch.device
+                 ) -> tuple[Any, Any]:
+    """The agent and replay buffer for the env's observations: SAC and a flat buffer for a
+    vector, PixelSAC (Appendix A.2) and a frame buffer for a `pixels` + `proprio` dict."""
+    import gymnasium as gym
+
+    space = env.observation_space
+    act_dim = int(np.prod(env.action_space.shape))
+    if isinstance(space, gym.spaces.Dict):
+        from mintime.agents.pixel_sac import PixelSAC
+        from mintime.agents.replay import PixelReplayBuffer
+
+        proprio = int(np.prod(space["proprio"].shape)) if "proprio" in space.spaces else 0
+        agent = PixelSAC(space["pixels"].shape, proprio, act_dim, config.pixel_sac_config(),
+                         seed=seed["agent"], device=device)
+        buffer = PixelReplayBuffer(config.buffer_size, space, env.action_space,
+                                   seed=seed["buffer"], device=device)
+        return agent, buffer
+    agent = SAC(int(np.prod(space.shape)), act_dim, config.sac_config(), seed=seed["agent"],
+                device=device)
+    buffer = ReplayBuffer(space.shape, act_dim, config.buffer_size, seed=seed["buffer"],
+                          device=device)
+    return agent, buffer
 
 
 class TrainingDiverged(RuntimeError):
@@ -90,12 +117,10 @@ class Trainer:
         seed = seeds(config.seed)
         self.env = mintime.make(config.env, formulation=config.formulation, seed=seed["env"],
                                 **config.env_options())
-        obs_shape = self.env.observation_space.shape
-        act_dim = int(np.prod(self.env.action_space.shape))
-        self.agent = SAC(int(np.prod(obs_shape)), act_dim, config.sac_config(),
-                         seed=seed["agent"], device=self.device)
-        self.buffer = ReplayBuffer(obs_shape, act_dim, config.buffer_size, seed=seed["buffer"],
-                                   device=self.device)
+        self.agent, self.buffer = make_learner(config, self.env, seed, self.device)
+        self.curriculum = (parse_curriculum(config.curriculum) if config.curriculum
+                           else None)
+        self.goal_parameter: float | None = None
         self.reset_penalty = getattr(self.env, "reset_penalty", 0)
         self.counters = Counters()
         self.recent: deque[dict[str, Any]] = deque(maxlen=RECENT_EPISODES)
@@ -112,6 +137,7 @@ class Trainer:
             "env": self.env.get_state(),
             "obs": self.obs,
             "recent": list(self.recent),
+            "goal_parameter": self.goal_parameter,
             "metric_sum": self._metric_sum.cpu(),
             "metric_count": self._metric_count,
             "torch_rng": torch.get_rng_state(),
@@ -126,6 +152,7 @@ class Trainer:
         self.env.set_state(state["env"])
         self.obs = state["obs"]
         self.recent.extend(state["recent"])
+        self.goal_parameter = state.get("goal_parameter")
         self._metric_sum = state["metric_sum"].to(self.device)
         self._metric_count = state["metric_count"]
         torch.set_rng_state(state["torch_rng"])
@@ -153,6 +180,7 @@ class Trainer:
             self._open_logs(resume_state["logs"])
         else:  # a new run, or one resumed before its first checkpoint: from step 0
             self._open_logs({} if resuming else None)
+            self._apply_curriculum()
             self.obs, _ = self.env.reset()
         config, c = self.config, self.counters
         every = {"checkpoint": config.checkpoint_every, "save": config.save_every,
@@ -218,7 +246,16 @@ class Trainer:
         episode = info.get("task_episode")
         if episode is not None:
             self._log_episode(episode)
-        self.obs = self.env.reset()[0] if terminated or truncated else next_obs
+        if terminated or truncated:
+            self._apply_curriculum()
+            self.obs = self.env.reset()[0]
+        else:
+            self.obs = next_obs
+
+    def _apply_curriculum(self) -> None:
+        """The curriculum's value at this step, for the goals drawn from the next reset on."""
+        if self.curriculum is not None:
+            self.goal_parameter = self.curriculum.apply(self.env, self.counters.step)
 
     def _update(self) -> None:
         metrics = self.agent.update(self.buffer.sample(self.config.batch_size))
@@ -285,7 +322,8 @@ class Trainer:
                                "episodes": c.episodes, "return_recent": stats["return_mean"],
                                "steps_per_second": stats["steps_per_second"],
                                "updates_per_second": stats["updates_per_second"],
-                               "wall_time": self._wall_time()}
+                               "wall_time": self._wall_time(),
+                               "goal_parameter": self.goal_parameter}
         if self._metric_count:
             means = (self._metric_sum / self._metric_count).tolist()
             row.update(zip(METRIC_KEYS, means, strict=True))
@@ -312,6 +350,7 @@ class Trainer:
     def _save_snapshot(self) -> None:
         c = self.counters
         self.run.save_snapshot(c.step, {"env_steps": c.env_steps,
+                                        "agent": type(self.agent).__name__,
                                         "policy": self.agent.policy_state_dict(),
                                         "config": self.config.to_dict()})
 
@@ -368,7 +407,15 @@ def check_task(config: TrainConfig) -> None:
     options = config.env_options()
     if options.get("time_limit") == "auto":
         options["time_limit"] = 1
-    mintime.make(config.env, formulation=config.formulation, **options).close()
+    env = mintime.make(config.env, formulation=config.formulation, **options)
+    # The networks must fit the observations (a pixel encoder needs a large enough image).
+    make_learner(config.replace(buffer_size=min(config.buffer_size, 1000)), env, seeds(0),
+                 torch.device("cpu"))
+    if config.curriculum:
+        curriculum = parse_curriculum(config.curriculum)
+        curriculum.apply(env, 0)  # a UserError if the env has no such goal parameter
+        curriculum.apply(env, curriculum.steps)
+    env.close()
 
 
 def choose_time_limit(config: TrainConfig, run: RunDir) -> TrainConfig:

@@ -24,7 +24,32 @@ from typing import Any
 
 import numpy as np
 
-Step = tuple[np.ndarray, np.ndarray, np.ndarray]
+Step = tuple[Any, np.ndarray, np.ndarray]
+#: A batch of observations: an array (lanes, ...), or for pixel tasks a dict of such arrays.
+Observations = Any
+
+
+def stack(observations: Sequence[Any]) -> Observations:
+    """One observation per lane as a batch (dicts key by key)."""
+    if isinstance(observations[0], dict):
+        return {key: np.stack([o[key] for o in observations]) for key in observations[0]}
+    return np.stack(observations)
+
+
+def take(obs: Observations, lanes: np.ndarray) -> Observations:
+    """The observations of some lanes."""
+    if isinstance(obs, dict):
+        return {key: value[lanes] for key, value in obs.items()}
+    return obs[lanes]
+
+
+def put(obs: Observations, lanes: np.ndarray, values: Observations) -> None:
+    """Overwrite the observations of some lanes."""
+    if isinstance(obs, dict):
+        for key, value in obs.items():
+            value[lanes] = values[key]
+    else:
+        obs[lanes] = values
 
 
 class EnvList:
@@ -36,7 +61,7 @@ class EnvList:
 
     def reset(self, lanes: np.ndarray, keep_goal: bool) -> np.ndarray:
         options = {"keep_goal": True} if keep_goal else None
-        return np.stack([self.envs[i].reset(options=options)[0] for i in lanes])
+        return stack([self.envs[i].reset(options=options)[0] for i in lanes])
 
     def step(self, actions: np.ndarray, lanes: np.ndarray) -> Step:
         obs, reached, distance = [], np.zeros(len(lanes), bool), np.zeros(len(lanes))
@@ -44,7 +69,7 @@ class EnvList:
             o, _, _, _, info = self.envs[i].step(actions[k])
             obs.append(o)
             reached[k], distance[k] = info["goal_reached"], info["goal_distance"]
-        return np.stack(obs), reached, distance
+        return stack(obs), reached, distance
 
     def close(self) -> None:
         for env in self.envs:
