@@ -3,6 +3,12 @@
     python bench/learn_reacher.py [--steps 200000] [--seeds 0,1] [--parallel 2] \
         [--out bench/results/learn_reacher]
 
+From pixels (issue 6's learning check: PixelSAC on CPU at a reduced size):
+
+    python bench/learn_reacher.py --env visual-reacher-easy --settings no-velocity-bound \
+        --seeds 0 --parallel 1 --steps 60000 --time-limit 100 --image-size 64,64 \
+        --batch-size 64 --threads 2 --out bench/results/learn_visual_reacher
+
 Runs `mintime train --env reacher-easy --formulation min-time` for each seed, once with
 `--env-kwargs velocity_tolerance:None` (the setting of the paper's Sec. 5 study) and once with
 the default tolerance (0.5, 1.2) rad/s, as separate processes (`--parallel` at a time, one
@@ -35,7 +41,9 @@ SETTINGS = {"no-velocity-bound": ["--env-kwargs", "velocity_tolerance:None"],
 
 def initial_policy_steps_per_episode(tolerance: object, steps: int, time_limit: int,
                                      penalty: int, seed: int) -> tuple[float, int]:
-    """Mean task-episode length (in `step`s) of tanh(N(0, I)) actions, and episodes done."""
+    """Mean task-episode length (in `step`s) of tanh(N(0, I)) actions, and episodes done, on
+    the state task (the visual task's physics and goal test are the state task's, and the
+    initial policy ignores the observation)."""
     import mintime
 
     env = mintime.make("reacher-easy", time_limit=time_limit, reset_penalty=penalty,
@@ -55,17 +63,20 @@ def initial_policy_steps_per_episode(tolerance: object, steps: int, time_limit: 
 
 def run(out: Path, name: str, seed: int, args: argparse.Namespace) -> Path:
     run_dir = out / f"{name}-s{seed}"
+    env_kwargs = SETTINGS[name][1:] + ([f"image_size:{args.image_size}"] if args.image_size
+                                       else [])
     if (run_dir / "summary.json").is_file():
         return run_dir
     if run_dir.exists():  # interrupted earlier: continue it
         command = [sys.executable, "-m", "mintime", "train", "--resume", str(run_dir),
                    "--steps", str(args.steps), "--quiet"]
     else:
-        command = [sys.executable, "-m", "mintime", "train", "--env", "reacher-easy",
+        command = [sys.executable, "-m", "mintime", "train", "--env", args.env,
                    "--formulation", "min-time", "--time-limit", str(args.time_limit),
                    "--reset-penalty", str(args.reset_penalty), "--steps", str(args.steps),
-                   "--seed", str(seed), "--threads", "1", "--quiet", "--run-dir",
-                   str(run_dir), *SETTINGS[name]]
+                   "--seed", str(seed), "--threads", str(args.threads),
+                   "--batch-size", str(args.batch_size), "--quiet", "--run-dir",
+                   str(run_dir), *(["--env-kwargs", *env_kwargs] if env_kwargs else [])]
     with open(out / f"{name}-s{seed}.log", "a") as log:
         subprocess.run(command, stdout=log, stderr=subprocess.STDOUT, check=False)
     return run_dir
@@ -80,6 +91,11 @@ def episode_lengths(run_dir: Path) -> np.ndarray:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--env", default="reacher-easy",
+                        choices=("reacher-easy", "visual-reacher-easy"))
+    parser.add_argument("--image-size", help="visual-reacher-easy: H,W (default: the env's)")
+    parser.add_argument("--batch-size", type=int, default=256)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
     parser.add_argument("--steps", type=int, default=200_000)
     parser.add_argument("--seeds", default="0,1")
     parser.add_argument("--parallel", type=int, default=2)
@@ -101,8 +117,9 @@ def main() -> None:
         with ThreadPoolExecutor(args.parallel) as pool:
             dirs = list(pool.map(lambda job: run(out, job[0], job[1], args), jobs))
 
-    print(f"reacher-easy min-time, time limit {args.time_limit}, reset penalty "
-          f"{args.reset_penalty}, {args.steps:,} steps per run")
+    size = f", images {args.image_size}" if args.image_size else ""
+    print(f"{args.env} min-time, time limit {args.time_limit}, reset penalty "
+          f"{args.reset_penalty}, {args.steps:,} steps per run, batch {args.batch_size}{size}")
     print(f"{'run':<24} {'episodes':>8} {'mean steps/episode':>19} {'last 20':>8} "
           f"{'initial policy':>15} {'wall (min)':>10}")
     baselines = {}
