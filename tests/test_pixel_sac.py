@@ -146,6 +146,7 @@ def test_from_spaces_and_too_small_images() -> None:
         ({"crop_pad": -1}, "crop_pad"),
         ({"conv_padding": 1.5}, "conv_padding"),
         ({"encoder_tau": 0.0}, "encoder_tau"),
+        ({"next_action_encoder": "actor"}, "next_action_encoder"),
         ({"tau": 2.0}, "tau"),  # SACConfig's checks still apply
     ],
 )
@@ -271,6 +272,11 @@ def test_update_crops_are_random_and_acting_uses_the_centre_crop() -> None:
         assert len(matches) == 1
         found.add(matches[0])
     assert len(found) > 30  # many positions, not always the centre
+    # next_action_encoder="target": the online encoder sees s only.
+    agent.config.next_action_encoder = "target"
+    seen.clear()
+    agent.update(batch)
+    assert len(seen) == 1
 
 
 # ------------------------------------------------------------------------------ initial policy
@@ -311,9 +317,13 @@ def test_update_returns_sacs_metric_keys_as_detached_scalars() -> None:
     assert metrics["alpha"].item() == pytest.approx(0.1)
 
 
-def test_critic_loss_is_the_textbook_one_with_target_encoder_and_online_next_action() -> None:
-    """Recompute the first update's critic loss from a copy of the agent and the same draws."""
-    agent = trained(seed=2, updates=3)
+@pytest.mark.parametrize("next_action_encoder", ["online", "target"])
+def test_critic_loss_is_the_textbook_one(next_action_encoder) -> None:
+    """Recompute an update's critic loss from a copy of the agent and the same random draws:
+    Q_targ through the target encoder, a' through the configured encoder."""
+    config = PixelSACConfig(hidden=(32, 32), conv_channels=8, conv_padding=1,
+                            next_action_encoder=next_action_encoder)
+    agent = trained(seed=2, updates=3, config=config)
     before = copy.deepcopy(agent)
     batch = make_batch(seed=7)
     n = batch.action.shape[0]
@@ -328,7 +338,8 @@ def test_critic_loss_is_the_textbook_one_with_target_encoder_and_online_next_act
     b = before
     with torch.no_grad():
         alpha = b.log_alpha.exp()
-        mean, log_std = b.actor(b._state(b.encoder(next_images), batch.next_obs))
+        policy_encoder = b.encoder if next_action_encoder == "online" else b.target_encoder
+        mean, log_std = b.actor(b._state(policy_encoder(next_images), batch.next_obs))
         next_a, next_logp = squashed_sample(mean, log_std, eps_next)
         q_next = b.target_critic(b._state(b.target_encoder(next_images), batch.next_obs),
                                  next_a).amin(0)
