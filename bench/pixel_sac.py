@@ -69,7 +69,7 @@ def conv_flops(image_hw: tuple[int, int], frames: int = 3, batch: int = 256) -> 
         c_in = CHANNELS
     forward, backward = sum(fwd), sum(fwd) + sum(d_input)
     return {"forward": forward, "backward": backward, "ours": 3 * forward + backward,
-            "naive": 4 * forward + backward}
+            "naive": 4 * forward + backward, "two": 2 * forward + backward}
 
 
 # ---------------------------------------------------------------------------- straightforward
@@ -241,16 +241,21 @@ def sync(device: torch.device) -> None:
 def bench_device(device: torch.device, args) -> list[dict[str, Any]]:
     pixel_shape = (9, *args.image)
     buffer = filled_buffer(pixel_shape, args.proprio, args.act, device)
+    def ours(**kw) -> PixelSAC:
+        return PixelSAC(pixel_shape, args.proprio, args.act, PixelSACConfig(**kw), device=device)
+
     impls: dict[str, Any] = {
         "straightforward": NaivePixelSAC(pixel_shape, args.proprio, args.act, device),
-        "mintime (NCHW)": PixelSAC(pixel_shape, args.proprio, args.act,
-                                   PixelSACConfig(channels_last=False), device=device),
-        "mintime": PixelSAC(pixel_shape, args.proprio, args.act, PixelSACConfig(),
-                            device=device),
+        "mintime (NCHW)": ours(channels_last=False),
+        "mintime": ours(),
+        "mintime, a' from target": ours(next_action_encoder="target"),
     }
+    if args.ablation:
+        plain = ours()
+        plain.encoder.fused = plain.target_encoder.fused = False
+        impls["mintime, unfused ReLU"] = plain
     if args.compile:
-        impls["mintime (compiled)"] = PixelSAC(pixel_shape, args.proprio, args.act,
-                                               PixelSACConfig(compile=True), device=device)
+        impls["mintime (compiled)"] = ours(compile=True)
     first = {}
     for name, agent in impls.items():  # warm-up (and compile)
         sync(device)
@@ -285,7 +290,8 @@ def bench_device(device: torch.device, args) -> list[dict[str, Any]]:
     rows = []
     for name, t in times.items():
         best = min(t)
-        gflop = flops["naive" if name == "straightforward" else "ours"] / 1e9
+        passes = {"straightforward": "naive", "mintime, a' from target": "two"}
+        gflop = flops[passes.get(name, "ours")] / 1e9
         rows.append({
             "device": device_name(device), "implementation": name, "updates_per_s": 1 / best,
             "ms_per_update": 1e3 * best, "median_ms": 1e3 * statistics.median(t),
@@ -301,7 +307,9 @@ def bench_device(device: torch.device, args) -> list[dict[str, Any]]:
     start = time.perf_counter()
     for _ in range(100):
         agent.act(o)
-    rows[-1 if not args.compile else -2]["act_ms"] = 1e3 * (time.perf_counter() - start) / 100
+    next(r for r in rows if r["implementation"] == "mintime")["act_ms"] = (
+        1e3 * (time.perf_counter() - start) / 100
+    )
     return rows
 
 
@@ -315,12 +323,12 @@ def print_table(rows: list[dict[str, Any]], args) -> None:
     print(f"\nimage {args.image[0]}x{args.image[1]} (crop {args.image[0] - 2 * PAD}x"
           f"{args.image[1] - 2 * PAD}), 3 stacked RGB frames, batch {args.batch}, best of "
           f"{args.rounds} rounds of {max(1, args.updates // args.rounds)} updates")
-    header = (f"| {'device':<24} | {'implementation':<20} | updates/s | ms/update | "
+    header = (f"| {'device':<24} | {'implementation':<24} | updates/s | ms/update | "
               f"vs straightforward | conv GFLOP | >= 12.5/s |")
     print(header)
     print("|" + "|".join("-" * (len(c)) for c in header.split("|")[1:-1]) + "|")
     for r in rows:
-        print(f"| {r['device']:<24} | {r['implementation']:<20} | {r['updates_per_s']:9.2f} | "
+        print(f"| {r['device']:<24} | {r['implementation']:<24} | {r['updates_per_s']:9.2f} | "
               f"{r['ms_per_update']:9.1f} | {r['vs_straightforward']:17.2f}x | "
               f"{r['conv_gflop']:10.1f} | {'yes' if r['realtime'] else 'no':>9} |")
     for r in rows:
@@ -352,6 +360,8 @@ def main() -> None:
     p.add_argument("--devices", default=None,
                    help="comma-separated (default: cpu, and cuda when available)")
     p.add_argument("--compile", action="store_true", help="also time PixelSAC(compile=True)")
+    p.add_argument("--ablation", action="store_true",
+                   help="also time PixelSAC with the plain (unfused) conv + ReLU")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args()
     torch.set_flush_denormal(True)  # first thing, so intra-op threads inherit it
