@@ -195,6 +195,12 @@ def test_frames_limit_the_size_when_episodes_are_short() -> None:
     buf = PixelReplayBuffer(10, obs_space(), ACT_SPACE, frame_capacity=16)
     run(buf, StackingEnv(episode=1), 50)
     assert len(buf) == 8
+    # The default frame ring: episodes of 20 steps fill the capacity, 1-step ones about half.
+    for episode, expected in [(20, 200), (1, (200 + 10 + 24) // 2)]:
+        buf = PixelReplayBuffer(200, obs_space(), ACT_SPACE)
+        assert buf.frame_capacity == 200 + 200 // 20 + 8 * K
+        run(buf, StackingEnv(episode=episode), 1000)
+        assert len(buf) == expected
 
 
 def test_non_stacking_observations_are_stored_fresh() -> None:
