@@ -24,7 +24,8 @@ What it decides where the paper is silent (documented in docs/pixel_sac.md):
   acting takes the centre crop.
 * The target critic has a target encoder, Polyak-averaged with it (``encoder_tau``, default the
   critic's ``tau``). The next action ``a' ~ pi(.|s')`` of the critic target is drawn from the
-  *online* encoder's features of ``s'``, the policy's own view of ``s'``.
+  *online* encoder's features of ``s'``, the policy's own view of ``s'``
+  (``next_action_encoder="target"`` uses the target encoder's: one encoder pass fewer).
 * Convolutions without padding; pixels enter as float 0..255 and the 1/255 scale is folded
   into the first convolution's weights (one less pass over the batch).
 * The actor's output layer starts at zero, as in :class:`mintime.agents.sac.SAC`: the initial
@@ -37,7 +38,9 @@ Speed (``bench/pixel_sac.py``; the convolutions are ~all of the time):
 * three encoder passes per update instead of a straightforward implementation's four: online
   with gradient on ``s`` (critic loss, and its detached output is the actor's input), online
   without gradient on ``s'`` (next action), target on ``s'`` (target Q);
-* ``config.compile=True`` wraps the encoder passes in ``torch.compile`` (off by default).
+* on CPU, convolution and ReLU as one oneDNN kernel (:class:`_ConvReLU`; ~4% per update);
+* ``config.compile=True`` wraps the encoder passes in ``torch.compile`` (off by default: it
+  measured no faster on CPU).
 
 Observations are dicts: ``pixels`` uint8 ``(C, H, W)`` (stacked RGB frames, oldest first) or a
 batch ``(B, C, H, W)``, ``proprio`` float ``(P,)`` / ``(B, P)``, and with
