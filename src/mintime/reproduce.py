@@ -196,7 +196,8 @@ def formulations_study(settings: Settings) -> list[Section]:
     figures = settings.out / "figures"
     sections, all_runs, failures = [], [], []
     sizes = ["| task | steps per run | runs (formulations x seeds) | cross-formulation "
-             "evaluation | wall time |", "|---|---|---|---|---|"]
+             "evaluation | training time, summed over runs | this invocation |",
+             "|---|---|---|---|---|---|"]
     for env in envs:
         start = time.perf_counter()
         steps = scaled(BUDGETS[env], settings.scale)
@@ -210,6 +211,7 @@ def formulations_study(settings: Settings) -> list[Section]:
         failures += failed
         sizes.append(f"| {env} | {steps:,} | {len(FORMULATIONS)} x {settings.seeds} | "
                      f"every {every:,} steps, {EVAL_EPISODES} episodes per formulation | "
+                     f"{_duration(_training_time(runs))} | "
                      f"{_duration(time.perf_counter() - start)} |")
     if not all_runs:
         return [Section("Formulations (Sec. 4)", ["No run finished."], failures)]
@@ -263,7 +265,7 @@ def formulations_study(settings: Settings) -> list[Section]:
             last = _last_points(rows)
             cells = [_ci(last[f]) if f in last else "-" for f in FORMULATIONS]
             lines.append(f"| {env} | [{scored}](figures/{name}) | " + " | ".join(cells) + " |")
-    lines += ["", *[n for n in notes if not n.startswith("![")]]
+    lines += ["", *[n for n in notes if n.startswith("- ")]]
     sections.append(Section("Formulations (Sec. 4): cross-formulation evaluation", lines,
                             failures))
     return sections
@@ -463,6 +465,14 @@ def _with_episodes(runs: Sequence[Path]) -> tuple[list[Path], list[Path]]:
     return kept, left_out
 
 
+def _training_time(runs: Sequence[Path]) -> float:
+    """Seconds of training of finished runs (their summary.json's wall_time), summed."""
+    import json
+
+    return sum(json.loads((run / "summary.json").read_text())["wall_time"] for run in runs
+               if (run / "summary.json").is_file())
+
+
 def _last_points(rows: list[dict]) -> dict[str, dict]:
     """The last grid point of each group's curve."""
     last: dict[str, dict] = {}
@@ -489,8 +499,9 @@ def _ratio_line(env: str, cell: dict[tuple[str, str], dict]) -> str:
         return f"- {env}: no ratio (a formulation has no finished run or none reached the goal)"
     if guiding is None or fast is None or on is None:
         return f"- {env}: no ratio (a formulation's policies never reached the goal)"
-    return (f"- {env}: guiding / min-time steps to goal = {guiding / fast:.2f}x; min-time stays "
-            f"on goal {on:+.0f} steps more than guiding.")
+    return (f"- {env}: steps to goal, guiding / min-time = {guiding / fast:.2f}x (the paper: "
+            f"~3x Reacher-Easy, ~2x Reacher-Hard); steps on goal, min-time - guiding = "
+            f"{on:+.0f} (the paper: over +500).")
 
 
 def _hits_vs_return(env: str, time_limits: Sequence[int], mean_hits: np.ndarray,
