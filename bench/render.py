@@ -145,10 +145,12 @@ class ReacherRaster:
         shoulder = data.xpos["arm", :2]
         hand = data.xpos["hand", :2]
         finger = data.xpos["finger", :2]
-        self._paint(shoulder, shoulder, self.radius["root"], self.colour["root"])
+        # Bottom to top: the links (z 0..0.02), the shoulder's post (0..0.02, drawn over them),
+        # the fingertip, the target sphere (up to z 0.06).
         self._paint(shoulder, hand, self.radius["arm"], self.colour["arm"])
         self._paint(hand, hand + 0.1 / 0.12 * (finger - hand), self.radius["hand"],
                     self.colour["hand"])
+        self._paint(shoulder, shoulder, self.radius["root"], self.colour["root"])
         self._paint(finger, finger, self.radius["finger"], self.colour["finger"])
         target = data.geom_xpos["target", :2]
         self._paint(target, target, self.radius["target"], self.colour["target"])

@@ -113,13 +113,13 @@ class SceneRenderer:
     frame. What costs time on Mesa's CPU rasteriser and adds nothing at ~100 px is left out
     (render-only speed-ups measured by ``python bench/render.py --ablation``):
 
-    - the scene's shadows, reflections, skybox, fog and haze (mjvScene flags): 7-17x;
+    - the scene's shadows, reflections, skybox, fog and haze (mjvScene flags): 7-29x;
     - finely tessellated primitives: spheres, capsules and cylinders are built with `slices`
-      x `stacks` = 12 x 6 facets instead of MuJoCo's 28 x 16: 2.4x on reacher, 5.8x on
+      x `stacks` = 12 x 6 facets instead of MuJoCo's 28 x 16: 2.8x on reacher, 5.9x on
       ball-in-cup, whose slack string alone is drawn as 28 capsules. At 100 px the images
       look the same;
     - an offscreen framebuffer larger than the image (the model's 640 x 480): it is made the
-      image's size (~10%).
+      image's size (within the timing noise, but free).
 
     Multisampling (the model's `offsamples`, 4 in dm_control's tasks) is kept: it costs about
     2x but gives the small targets smooth, sub-pixel edges. The model is left as it was found
