@@ -73,3 +73,28 @@ def test_an_image_too_small_for_the_encoder_is_refused_before_writing(tmp_path, 
     assert main(["train", *args, "--steps", "100", "--run-dir", str(tmp_path / "r")]) == 2
     assert "too small" in capsys.readouterr().err
     assert not (tmp_path / "r").exists()
+
+
+def test_sim_visual_reacher_feeds_the_previous_action_to_the_networks(tmp_path):
+    import mintime
+    from mintime.evaluate import load_policy
+
+    env = mintime.make("sim-visual-reacher", image_size=(40, 40), seed=0)
+    obs, _ = env.reset()
+    assert (obs["prev_action"] == 0).all()
+    action = env.action_space.sample()
+    obs, *_ = env.step(action)
+    assert obs["prev_action"] == pytest.approx(action)
+    state = env.get_state()
+    env.step(env.action_space.sample())
+    env.set_state(state)
+    assert env.unwrapped._prev_action == pytest.approx(action)  # restored with the state
+
+    run = tmp_path / "run"
+    assert main(["train", "--env", "sim-visual-reacher", "--env-kwargs", "image_size:40,40",
+                 "--time-limit", "30", "--hidden", "16,16", "--warmup", "40", "--batch-size",
+                 "8", "--buffer-size", "500", "--threads", "1", "--quiet", "--steps", "80",
+                 "--run-dir", str(run)]) == 0
+    policy = load_policy(next((run / "snapshots").glob("*.pt")))
+    assert policy.config.previous_action
+    assert policy.state_dim == policy.encoder.feature_dim + 6 + 3  # proprio 6, action 3

@@ -44,7 +44,8 @@ def test_default_spaces(env_id):
     proprio, action, (height, width) = PIXEL_ENVS[env_id]
     env = mintime.make(env_id, seed=0)
     space = env.observation_space
-    assert set(space.spaces) == {"pixels", "proprio"}
+    robot_like = mintime.ENVS[env_id].options["previous_action"]  # sim-visual-reacher
+    assert set(space.spaces) == {"pixels", "proprio"} | ({"prev_action"} if robot_like else set())
     assert space["pixels"].shape == (9, height, width) and space["pixels"].dtype == np.uint8
     assert space["proprio"].shape == (proprio,) and space["proprio"].dtype == np.float32
     assert env.action_space.shape == (action,)

@@ -16,6 +16,7 @@ moment and resumed writes the same `episodes.csv` as an uninterrupted run, bar `
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import signal
 import sys
 import time
@@ -61,7 +62,10 @@ def make_learner(config: TrainConfig, env: Any, seed: dict[str, int], device: to
         from mintime.agents.replay import PixelReplayBuffer
 
         proprio = int(np.prod(space["proprio"].shape)) if "proprio" in space.spaces else 0
-        agent = PixelSAC(space["pixels"].shape, proprio, act_dim, config.pixel_sac_config(),
+        # Robot-style tasks observe their previous action; the networks then take it in too.
+        sac_config = dataclasses.replace(config.pixel_sac_config(),
+                                         previous_action="prev_action" in space.spaces)
+        agent = PixelSAC(space["pixels"].shape, proprio, act_dim, sac_config,
                          seed=seed["agent"], device=device)
         buffer = PixelReplayBuffer(config.buffer_size, space, env.action_space,
                                    seed=seed["buffer"], device=device)

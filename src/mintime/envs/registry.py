@@ -83,7 +83,8 @@ def _dot_reacher(**kwargs: Any) -> GoalEnv:
 _REACHER_MIN_TIME = {"min-time": {"velocity_tolerance": (0.5, 1.2)}}
 
 _VISUAL_REACHER_OPTIONS = {"image_size": (100, 100), "frame_stack": 3,
-                           "velocity_tolerance": None, "render_mode": None}
+                           "velocity_tolerance": None, "previous_action": False,
+                           "render_mode": None}
 
 ENVS: dict[str, EnvSpec] = {
     spec.id: spec
@@ -129,14 +130,15 @@ ENVS: dict[str, EnvSpec] = {
         EnvSpec(
             "visual-ball-in-cup", "mintime/VisualBallInCup-v0",
             "ball-in-cup from the side: 3 stacked frames + cup and ball velocities",
-            _visual_ball_in_cup, {"image_size": (84, 120), "frame_stack": 3, "render_mode": None},
+            _visual_ball_in_cup, {"image_size": (84, 120), "frame_stack": 3,
+                                  "previous_action": False, "render_mode": None},
         ),
         EnvSpec(
             "sim-visual-reacher", "mintime/SimVisualReacher-v0",
             "3-joint arm, wrist camera, red target on a monitor; goal: red covers goal_fraction",
             _sim_visual_reacher,
             {"image_size": (90, 120), "frame_stack": 3, "goal_fraction": 0.1,
-             "target_size": 0.03, "render_mode": None},
+             "target_size": 0.03, "previous_action": True, "render_mode": None},
         ),
     ]
 }

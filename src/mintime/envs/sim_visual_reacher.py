@@ -26,8 +26,9 @@ the velocity and stop at the joint limits (where the velocity becomes 0); MuJoCo
 camera's pose (kinematics) and renders.
 
 Observation: ``pixels`` (3 stacked frames, channel-first uint8, default 90 x 120, a webcam's
-4:3) and ``proprio`` (float32: the joint positions, then the joint velocities). Adding the
-previous action to the agent's input, as the paper does for robot tasks, is the agent's job.
+4:3), ``proprio`` (float32: the joint positions, then the joint velocities) and, as the paper's
+robot tasks feed their networks (Appendix A.2), ``prev_action`` (the previous action, zeros
+after a reset; `previous_action=False` leaves it out).
 
 Goal: `MaskGoal(RED_HSV, goal_fraction)` on the newest frame. A centred disc of radius r seen
 from D metres covers pi r^2 / (1.78 D^2) of the image (the view is 2 D tan 30 deg high, 4/3 as
@@ -142,7 +143,8 @@ class SimVisualReacherEnv(PixelGoalEnv):
 
     def __init__(self, image_size: Any = IMAGE_SIZE, frame_stack: int = FRAME_STACK,
                  goal_fraction: float = 0.1, target_size: float = 0.03,
-                 seed: int | None = None, render_mode: str | None = None) -> None:
+                 seed: int | None = None, render_mode: str | None = None,
+                 previous_action: bool = True) -> None:
         height, width = image_size_option(image_size)
         self.model = mujoco.MjModel.from_xml_string(MODEL_XML)
         self.data = mujoco.MjData(self.model)
@@ -153,7 +155,8 @@ class SimVisualReacherEnv(PixelGoalEnv):
         camera = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, "wrist")
         # The target is the scene: its disc gets 32 facets (a 12-gon would show up close).
         super().__init__(self.model, camera, (height, width), frame_stack,
-                         2 * self._n_joints, render_mode, slices=32)
+                         2 * self._n_joints, render_mode, slices=32,
+                         previous_action=self._n_joints if previous_action else 0)
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(self._n_joints,), dtype=np.float32)
         # The values new goals get, and the goal in effect.
         self.goal_fraction = check_fraction(goal_fraction)

@@ -209,7 +209,11 @@ class PixelGoalEnv(GoalEnv):
 
     def __init__(self, model: mujoco.MjModel, camera: mujoco.MjvCamera | int,
                  image_size: tuple[int, int], frame_stack: int, proprio_size: int,
-                 render_mode: str | None, slices: int = 12, stacks: int = 6) -> None:
+                 render_mode: str | None, slices: int = 12, stacks: int = 6,
+                 previous_action: int = 0) -> None:
+        """`previous_action`: the action size to observe the previous action as
+        ``obs["prev_action"]`` (zeros after a reset; Appendix A.2 feeds it to the robots'
+        networks), or 0 for none."""
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.render_mode = render_mode
@@ -218,22 +222,33 @@ class PixelGoalEnv(GoalEnv):
         self.frame_stack = integer("frame_stack", frame_stack, 1)
         self.renderer = SceneRenderer(model, height, width, camera, slices, stacks)
         self._frames = FrameStack(self.frame_stack, height, width)
-        self.observation_space = gym.spaces.Dict({
+        spaces = {
             "pixels": gym.spaces.Box(0, 255, shape=self._frames.shape, dtype=np.uint8),
             "proprio": gym.spaces.Box(-np.inf, np.inf, shape=(proprio_size,), dtype=np.float32),
-        })
+        }
+        self._prev_action = None
+        if previous_action:
+            self._prev_action = np.zeros(previous_action, dtype=np.float32)
+            spaces["prev_action"] = gym.spaces.Box(-1.0, 1.0, shape=(previous_action,),
+                                                   dtype=np.float32)
+        self.observation_space = gym.spaces.Dict(spaces)
 
     # -- gymnasium API ---------------------------------------------------------------------
     def reset(self, *, seed: int | None = None,
               options: dict[str, Any] | None = None) -> tuple[dict[str, np.ndarray], dict]:
         super().reset(seed=seed)
         self._reset_task(seed, options)
+        if self._prev_action is not None:
+            self._prev_action[:] = 0.0
         frame = self.renderer.render(self._data())
         self._on_frame(frame)
         return self._observation(self._frames.reset(frame)), self._info()
 
     def step(self, action: Any) -> tuple[dict[str, np.ndarray], float, bool, bool, dict]:
         self._step_task(action)
+        if self._prev_action is not None:
+            self._prev_action[:] = np.clip(np.asarray(action, dtype=np.float32).reshape(-1),
+                                           -1.0, 1.0)
         frame = self.renderer.render(self._data())
         self._on_frame(frame)
         info = self._info()
@@ -252,7 +267,10 @@ class PixelGoalEnv(GoalEnv):
 
     # -- checkpoints -----------------------------------------------------------------------
     def get_state(self) -> dict[str, Any]:
-        return {"task": self._task_state(), "frames": self._frames.stack.copy()}
+        state = {"task": self._task_state(), "frames": self._frames.stack.copy()}
+        if self._prev_action is not None:
+            state["prev_action"] = self._prev_action.copy()
+        return state
 
     def set_state(self, state: dict[str, Any]) -> None:
         self._set_task_state(state["task"])
@@ -261,11 +279,16 @@ class PixelGoalEnv(GoalEnv):
             raise ValueError(f"the state's frames have shape {frames.shape}; this env's "
                              f"frame stack is {self._frames.shape}")
         self._frames.stack = frames.copy()
+        if self._prev_action is not None:
+            self._prev_action[:] = state.get("prev_action", 0.0)
         self._on_frame(np.ascontiguousarray(latest_frame(self._frames.stack)))
 
     # -- what a task provides ----------------------------------------------------------------
     def _observation(self, pixels: np.ndarray) -> dict[str, np.ndarray]:
-        return {"pixels": pixels, "proprio": self._proprio()}
+        obs = {"pixels": pixels, "proprio": self._proprio()}
+        if self._prev_action is not None:
+            obs["prev_action"] = self._prev_action.copy()
+        return obs
 
     def _on_frame(self, frame: np.ndarray) -> None:
         """A new frame (H, W, 3) was rendered (valid during the call only)."""
@@ -314,7 +337,7 @@ class VisualTaskEnv(PixelGoalEnv):
 
     def __init__(self, task_env: Any, camera: TaskCamera, image_size: Any,
                  proprio: slice, frame_stack: int = FRAME_STACK,
-                 render_mode: str | None = None) -> None:
+                 render_mode: str | None = None, previous_action: bool = False) -> None:
         self.task_env = task_env
         self._proprio_slice = proprio
         self.action_space = task_env.action_space
@@ -322,7 +345,8 @@ class VisualTaskEnv(PixelGoalEnv):
         model = task_env.physics.model.ptr
         proprio_size = len(range(*proprio.indices(task_env.observation_space.shape[0])))
         super().__init__(model, camera.mjv_camera(model, height, width), (height, width),
-                         frame_stack, proprio_size, render_mode)
+                         frame_stack, proprio_size, render_mode,
+                         previous_action=task_env.action_space.shape[0] if previous_action else 0)
         self._state_obs: np.ndarray | None = None
 
     # The goal is the state env's.
@@ -360,7 +384,8 @@ class VisualTaskEnv(PixelGoalEnv):
 
 def visual_reacher(target_size: float, image_size: Any = REACHER_IMAGE_SIZE,
                    frame_stack: int = FRAME_STACK, velocity_tolerance: Any = None,
-                   seed: int | None = None, render_mode: str | None = None) -> VisualTaskEnv:
+                   seed: int | None = None, render_mode: str | None = None,
+                   previous_action: bool = False) -> VisualTaskEnv:
     """dm_control's reacher from a top-down camera; proprio: the two joint velocities."""
     from mintime.envs.dm_control_tasks import ReacherEnv
 
@@ -368,12 +393,12 @@ def visual_reacher(target_size: float, image_size: Any = REACHER_IMAGE_SIZE,
     task = ReacherEnv(target_size=target_size, velocity_tolerance=velocity_tolerance, seed=seed)
     # ReacherEnv's observation: qpos (0:2), finger-to-target (2:4), qvel (4:6).
     return VisualTaskEnv(task, REACHER_CAMERA, image_size, slice(4, 6), frame_stack,
-                         render_mode)
+                         render_mode, previous_action)
 
 
 def visual_ball_in_cup(image_size: Any = BALL_IN_CUP_IMAGE_SIZE, frame_stack: int = FRAME_STACK,
-                       seed: int | None = None,
-                       render_mode: str | None = None) -> VisualTaskEnv:
+                       seed: int | None = None, render_mode: str | None = None,
+                       previous_action: bool = False) -> VisualTaskEnv:
     """dm_control's ball-in-cup from the side; proprio: cup and ball velocities (x, z each)."""
     from mintime.envs.dm_control_tasks import BallInCupEnv
 
@@ -381,4 +406,4 @@ def visual_ball_in_cup(image_size: Any = BALL_IN_CUP_IMAGE_SIZE, frame_stack: in
     task = BallInCupEnv(seed=seed)
     # BallInCupEnv's observation: qpos (0:4), qvel (4:8).
     return VisualTaskEnv(task, BALL_IN_CUP_CAMERA, image_size, slice(4, 8), frame_stack,
-                         render_mode)
+                         render_mode, previous_action)
