@@ -1,0 +1,453 @@
+"""The two ends of the local-remote split: `LearnerEndpoint` (workstation) and `RobotEndpoint`.
+
+Transitions flow robot -> learner, reliably; policies flow learner -> robot, newest wins.
+
+Delivery (go-back-N with persisted acknowledgements):
+
+- The robot numbers every transition ``0, 1, 2, ...`` and keeps each one until the learner says
+  it is *persisted* (in a checkpoint), not merely received.
+- The learner accepts transitions only in order: a batch starting past the next expected number
+  is dropped (a gap), a repeat is dropped (a duplicate), an overlap keeps only the new tail. So
+  `LearnerEndpoint.transitions_received` is exactly the number of distinct transitions seen.
+- Every batch and ping is answered with an ``ack`` carrying ``received`` (next expected number),
+  ``persisted`` and the learner's ``incarnation`` (random per process). The robot rewinds to
+  ``received`` and resends when the incarnation changes (a restarted learner) or when no ack has
+  advanced for ``resend_after`` seconds (lost messages, a cut link).
+
+Neither endpoint has threads: call ``poll`` regularly (the robot once per control cycle with
+``timeout=0``; it never blocks then). ZeroMQ reconnects TCP links by itself in the background.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import time
+from collections import deque
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+import zmq
+
+from mintime.errors import UserError
+from mintime.remote import wire
+from mintime.remote.wire import (
+    ACK,
+    DEFAULT_MAX_MESSAGE_BYTES,
+    PING,
+    POLICY,
+    TRANSITIONS,
+    MessageError,
+    TransportError,
+)
+
+log = logging.getLogger("mintime.remote")
+
+#: At most this many transitions go in one message (resends are batched).
+MAX_BATCH = 256
+
+
+@dataclass(frozen=True)
+class TransitionBatch:
+    """Consecutive new transitions ``first_seq, first_seq + 1, ...``, stacked on axis 0."""
+
+    first_seq: int
+    arrays: dict[str, np.ndarray]
+
+    def __len__(self) -> int:
+        return len(next(iter(self.arrays.values())))
+
+
+@dataclass(frozen=True)
+class Policy:
+    """Policy weights as published by the learner; a larger ``version`` is newer."""
+
+    version: int
+    arrays: dict[str, np.ndarray]
+
+
+def _socket_options(sock: zmq.Socket, max_message_bytes: int) -> None:
+    sock.setsockopt(zmq.LINGER, 0)  # closing never blocks; unsent data is resent anyway
+    # A single frame over the limit makes ZeroMQ drop that peer's connection (only that one).
+    sock.setsockopt(zmq.MAXMSGSIZE, max_message_bytes)
+    sock.setsockopt(zmq.RECONNECT_IVL, 100)
+    sock.setsockopt(zmq.RECONNECT_IVL_MAX, 1000)
+
+
+def _count_rejection(counts: dict[bytes, int], peer: bytes, error: MessageError) -> None:
+    """Log a rejected message: the 1st, 10th, 100th, ... per peer, so a flood cannot flood logs."""
+    if len(counts) > 10_000:
+        counts.clear()  # many distinct bad peers: forget old ones rather than grow without bound
+    n = counts.get(peer, 0) + 1
+    counts[peer] = n
+    if n == 10 ** (len(str(n)) - 1):
+        log.warning("rejected message %d from peer %s: %s", n, peer.hex() or "?", error)
+
+
+class LearnerEndpoint:
+    """The learner's side: receives transitions from robots and publishes policies to them.
+
+    One ROUTER socket serves every peer, so a peer without the token, or sending garbage, has
+    its messages dropped and logged while the good peer's traffic goes on.
+
+    ``resume_from`` is the number of transitions already persisted by a previous run of this
+    learner (its checkpoint's count): the robot then resends everything from there.
+    """
+
+    def __init__(
+        self,
+        address: str,
+        token: str,
+        *,
+        resume_from: int = 0,
+        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+        peer_timeout: float = 5.0,
+    ) -> None:
+        self._key = wire.token_key(token)
+        self._max = max_message_bytes
+        self._peer_timeout = peer_timeout
+        self._incarnation = os.urandom(8).hex()
+        self._received = int(resume_from)
+        self._persisted = int(resume_from)
+        self._peers: dict[bytes, float] = {}  # peer identity -> last valid message (monotonic)
+        self._peer_versions: dict[bytes, int] = {}  # policy version each peer reports holding
+        self._policy: Policy | None = None
+        self._policy_sent: dict[bytes, float] = {}
+        self._rejections: dict[bytes, int] = {}
+        self.duplicates = 0
+        """Transitions that arrived again (after a resend) and were dropped."""
+        self._context = zmq.Context.instance()
+        self._socket = self._context.socket(zmq.ROUTER)
+        _socket_options(self._socket, max_message_bytes)
+        self._socket.setsockopt(zmq.ROUTER_MANDATORY, 0)  # a vanished peer's replies are dropped
+        # ZeroMQ closes sockets in the background, so a port this process (or a killed learner)
+        # just released can take a moment to come free: retry "address in use" for a second.
+        deadline = time.monotonic() + 1.0
+        while True:
+            try:
+                self._socket.bind(address)
+                break
+            except zmq.ZMQError as e:
+                if e.errno == zmq.EADDRINUSE and time.monotonic() < deadline:
+                    time.sleep(0.02)
+                    continue
+                self._socket.close()
+                raise UserError(f"cannot listen on {address}: {e}") from None
+        self.address = self._socket.getsockopt_string(zmq.LAST_ENDPOINT)
+        """The bound address (with the real port when ``address`` asked for ``*``)."""
+
+    @classmethod
+    def bind(cls, address: str, token: str, **kwargs) -> LearnerEndpoint:
+        """Listen on ``address`` (e.g. ``tcp://0.0.0.0:5555``)."""
+        return cls(address, token, **kwargs)
+
+    @property
+    def transitions_received(self) -> int:
+        """Distinct transitions received (this run and the resumed ones)."""
+        return self._received
+
+    @property
+    def transitions_persisted(self) -> int:
+        return self._persisted
+
+    @property
+    def rejected(self) -> int:
+        """Messages dropped as malformed, oversized or unauthenticated."""
+        return sum(self._rejections.values())
+
+    def peers(self) -> list[bytes]:
+        """Identities of peers heard from within ``peer_timeout``."""
+        now = time.monotonic()
+        return [p for p, t in self._peers.items() if now - t < self._peer_timeout]
+
+    def poll(self, timeout: float = 0.0) -> list[TransitionBatch]:
+        """Handle incoming messages for up to ``timeout`` seconds; return the new transitions.
+
+        Returns as soon as something was received (after draining what is already queued).
+        """
+        batches: list[TransitionBatch] = []
+        deadline = time.monotonic() + timeout
+        while True:
+            remaining = max(0.0, deadline - time.monotonic())
+            wait_ms = 0 if batches else int(remaining * 1000)
+            if not self._socket.poll(wait_ms, zmq.POLLIN):
+                if batches or time.monotonic() >= deadline:
+                    return batches
+                continue
+            frames = self._socket.recv_multipart()
+            peer, body = frames[0], frames[1:]
+            try:
+                message = wire.decode(self._key, body, self._max, frozenset([TRANSITIONS, PING]))
+                if message.type == TRANSITIONS:
+                    batch = self._accept(message)
+                    if batch is not None:
+                        batches.append(batch)
+            except MessageError as e:
+                _count_rejection(self._rejections, peer, e)
+                continue
+            self._peers[peer] = time.monotonic()
+            version = message.meta.get("policy_version", -1)
+            self._peer_versions[peer] = version if type(version) is int else -1
+            self._send(peer, ACK, self._received, meta=self._ack_meta())
+            self._offer_policy(peer)
+
+    def _accept(self, message: wire.Message) -> TransitionBatch | None:
+        arrays = message.arrays
+        lengths = {a.shape[0] if a.ndim else -1 for a in arrays.values()}
+        if not arrays or len(lengths) != 1 or not 0 < (n := lengths.pop()) <= MAX_BATCH:
+            raise MessageError(f"a transitions message stacks 1..{MAX_BATCH} rows in every array")
+        first = message.seq
+        if first > self._received:
+            return None  # a gap: something before it was lost; the robot will go back
+        skip = self._received - first
+        self.duplicates += min(skip, n)
+        if skip >= n:
+            return None
+        new = {name: a[skip:] for name, a in arrays.items()}
+        self._received += n - skip
+        return TransitionBatch(first_seq=first + skip, arrays=new)
+
+    def ack_persisted(self, count: int) -> None:
+        """Say that transitions ``0 .. count-1`` are safe in a checkpoint (robots may drop them)."""
+        if not 0 <= count <= self._received:
+            raise ValueError(f"persisted {count} outside 0..{self._received} received")
+        self._persisted = max(self._persisted, int(count))
+        for peer in self.peers():
+            self._send(peer, ACK, self._received, meta=self._ack_meta())
+
+    def publish_policy(self, version: int, arrays: Mapping[str, np.ndarray]) -> None:
+        """Send policy weights to every live peer; also offered later to peers that lack them."""
+        self._policy = Policy(int(version), {k: np.asarray(v) for k, v in arrays.items()})
+        self._policy_sent.clear()
+        for peer in self.peers():
+            self._offer_policy(peer)
+
+    def _offer_policy(self, peer: bytes) -> None:
+        policy = self._policy
+        if policy is None or self._peer_versions.get(peer, -1) >= policy.version:
+            return
+        now = time.monotonic()
+        if now - self._policy_sent.get(peer, -np.inf) < 0.5:
+            return  # sent recently; the peer's next message will tell if it arrived
+        self._policy_sent[peer] = now
+        self._send(peer, POLICY, policy.version, policy.arrays)
+
+    def _ack_meta(self) -> dict[str, int | str]:
+        return {"persisted": self._persisted, "incarnation": self._incarnation}
+
+    def _send(self, peer: bytes, type_: str, seq: int, arrays=None, meta=None) -> None:
+        frames = wire.encode(self._key, type_, seq, arrays, meta)
+        with contextlib.suppress(zmq.Again):  # the peer is not reading; it will ask again
+            self._socket.send_multipart([peer, *frames], zmq.NOBLOCK)
+
+    def close(self) -> None:
+        self._socket.close()
+
+    def __enter__(self) -> LearnerEndpoint:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class RobotEndpoint:
+    """The robot's side: streams transitions reliably and keeps the newest policy.
+
+    ``send`` never blocks: a transition is stored until the learner reports it persisted, and
+    (re)sent whenever the link allows. ``latest_policy`` keeps returning the last policy received
+    while no learner is reachable; ``learner_alive`` turns False after ``learner_timeout``
+    seconds without a valid message, so the caller can stop (``--on-learner-loss stop``).
+
+    ``first_seq`` continues the numbering of an earlier run of this robot side; the learner
+    must then hold exactly ``first_seq`` transitions of that stream.
+    """
+
+    def __init__(
+        self,
+        address: str,
+        token: str,
+        *,
+        first_seq: int = 0,
+        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+        learner_timeout: float = 5.0,
+        heartbeat: float = 0.25,
+        resend_after: float = 1.0,
+        window: int = 4096,
+        max_unpersisted: int | None = None,
+    ) -> None:
+        self._key = wire.token_key(token)
+        self._address = address
+        self._max = max_message_bytes
+        self._learner_timeout = learner_timeout
+        self._heartbeat = heartbeat
+        self._resend_after = resend_after
+        self._window = window
+        self._max_unpersisted = max_unpersisted
+        self._next_seq = int(first_seq)  # the number the next transition gets
+        self._pending: deque[dict[str, np.ndarray]] = deque()  # seqs _pending_base, ... unpersisted
+        self._pending_base = int(first_seq)
+        self._cursor = int(first_seq)  # next seq to transmit
+        self._acked = int(first_seq)  # the learner's `received` in its last ack
+        self._last_progress = time.monotonic()
+        self._last_sent = -np.inf
+        self._last_heard = -np.inf
+        self._incarnation: str | None = None
+        self._policy: Policy | None = None
+        self._rejections: dict[bytes, int] = {}
+        self._context = zmq.Context.instance()
+        self._socket = self._open()
+
+    @classmethod
+    def connect(cls, address: str, token: str, **kwargs) -> RobotEndpoint:
+        """Connect to a learner at ``address`` (e.g. ``tcp://workstation:5555``)."""
+        return cls(address, token, **kwargs)
+
+    def _open(self) -> zmq.Socket:
+        sock = self._context.socket(zmq.DEALER)
+        _socket_options(sock, self._max)
+        sock.setsockopt(zmq.IMMEDIATE, 1)  # queue only on a live connection; else keep pending
+        sock.setsockopt(zmq.SNDHWM, 2 * self._window // MAX_BATCH + 16)
+        try:
+            sock.connect(self._address)
+        except zmq.ZMQError as e:
+            sock.close()
+            raise UserError(f"cannot connect to {self._address}: {e}") from None
+        return sock
+
+    def reconnect(self) -> None:
+        """Close the socket and open a new one (what a cut link looks like); nothing is lost."""
+        self._socket.close()
+        self._socket = self._open()
+        self._cursor = self._acked
+
+    @property
+    def transitions_sent(self) -> int:
+        """Transitions handed to `send` (each numbered once, however often it is resent)."""
+        return self._next_seq
+
+    @property
+    def transitions_acknowledged(self) -> int:
+        """Transitions the learner has said it received."""
+        return self._acked
+
+    @property
+    def transitions_persisted(self) -> int:
+        """Transitions the learner has said are in its checkpoint (dropped here)."""
+        return self._pending_base
+
+    @property
+    def unpersisted(self) -> int:
+        """Transitions held here until the learner persists them."""
+        return len(self._pending)
+
+    @property
+    def rejected(self) -> int:
+        return sum(self._rejections.values())
+
+    def send(self, transition: Mapping[str, np.ndarray]) -> int:
+        """Queue one transition (a dict of arrays, one row) for the learner; return its number."""
+        if self._max_unpersisted is not None and len(self._pending) >= self._max_unpersisted:
+            raise TransportError(
+                f"{len(self._pending)} transitions not yet persisted by the learner"
+            )
+        self._pending.append({k: np.asarray(v) for k, v in transition.items()})
+        seq = self._next_seq
+        self._next_seq += 1
+        self._transmit()
+        return seq
+
+    def latest_policy(self) -> Policy | None:
+        """The newest policy received so far (None before the first)."""
+        return self._policy
+
+    def learner_alive(self) -> bool:
+        """Whether a valid message came from the learner within ``learner_timeout`` seconds."""
+        return time.monotonic() - self._last_heard < self._learner_timeout
+
+    def poll(self, timeout: float = 0.0) -> Policy | None:
+        """Handle acks and policies, resend what is due; return a policy newer than before, if any.
+
+        With ``timeout=0`` it never blocks.
+        """
+        newer: Policy | None = None
+        wait_ms = int(timeout * 1000)
+        while self._socket.poll(wait_ms, zmq.POLLIN):
+            wait_ms = 0
+            frames = self._socket.recv_multipart()
+            try:
+                message = wire.decode(self._key, frames, self._max, frozenset([ACK, POLICY]))
+            except MessageError as e:
+                _count_rejection(self._rejections, b"learner", e)
+                continue
+            self._last_heard = time.monotonic()
+            if message.type == ACK:
+                self._on_ack(message)
+            elif self._policy is None or message.seq > self._policy.version:
+                self._policy = newer = Policy(message.seq, message.arrays)
+        now = time.monotonic()
+        if self._cursor > self._acked and now - self._last_progress > self._resend_after:
+            self._cursor = self._acked  # go back: something after `acked` did not arrive
+            self._last_progress = now
+        self._transmit()
+        if now - self._last_sent > self._heartbeat:
+            self._send(PING, self._next_seq, None)
+        return newer
+
+    def _on_ack(self, message: wire.Message) -> None:
+        received = message.seq
+        persisted, incarnation = message.meta.get("persisted"), message.meta.get("incarnation")
+        if type(persisted) is not int or not isinstance(incarnation, str) or persisted > received:
+            _count_rejection(self._rejections, b"learner", MessageError("bad ack"))
+            return
+        if received > self._next_seq:
+            raise TransportError(
+                f"the learner holds {received} transitions but only {self._next_seq} were sent: "
+                "it belongs to another robot run"
+            )
+        if received < self._pending_base:
+            raise TransportError(
+                f"the learner holds {received} transitions, but {self._pending_base} were "
+                "already dropped here as persisted: was it restarted without --resume?"
+            )
+        if incarnation != self._incarnation:
+            self._incarnation = incarnation  # a (re)started learner: resend from what it holds
+            self._cursor = received
+        if received != self._acked:
+            self._last_progress = time.monotonic()
+        self._acked = received
+        self._cursor = max(self._cursor, received)
+        while self._pending_base < persisted:
+            self._pending.popleft()
+            self._pending_base += 1
+
+    def _transmit(self) -> None:
+        """Send pending transitions from the cursor, in batches, within the window."""
+        while self._cursor < self._next_seq and self._cursor - self._acked < self._window:
+            start = self._cursor - self._pending_base
+            stop = min(start + MAX_BATCH, len(self._pending))
+            rows = [self._pending[i] for i in range(start, stop)]
+            arrays = {name: np.stack([r[name] for r in rows]) for name in rows[0]}
+            if not self._send(TRANSITIONS, self._cursor, arrays):
+                return
+            self._cursor += len(rows)
+
+    def _send(self, type_: str, seq: int, arrays) -> bool:
+        version = -1 if self._policy is None else self._policy.version
+        frames = wire.encode(self._key, type_, seq, arrays, {"policy_version": version})
+        try:
+            self._socket.send_multipart(frames, zmq.NOBLOCK)
+        except zmq.Again:
+            return False  # no live connection or queue full: stays pending
+        self._last_sent = time.monotonic()
+        return True
+
+    def close(self) -> None:
+        self._socket.close()
+
+    def __enter__(self) -> RobotEndpoint:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -1,0 +1,455 @@
+"""mintime.remote: the wire format, authentication, reliable streaming and policies, on loopback.
+
+Real ZeroMQ sockets on 127.0.0.1 throughout; the learner-crash test kills a real process.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+import zmq
+
+from mintime.errors import UserError
+from mintime.remote import (
+    AuthenticationError,
+    LearnerEndpoint,
+    MessageError,
+    OversizedMessage,
+    RobotEndpoint,
+    TransportError,
+    decode,
+    encode,
+    token_key,
+    wire,
+)
+
+TOKEN = "s3cret-token"
+KEY = token_key(TOKEN)
+LOOPBACK = "tcp://127.0.0.1:*"
+
+
+def transition(seq: int) -> dict[str, np.ndarray]:
+    """A transition whose content says which one it is."""
+    return {
+        "seq": np.int64(seq),
+        "obs": np.full(3, seq, dtype=np.float32),
+        "action": np.array([seq % 7, -1.0], dtype=np.float32),
+        "reward": np.float32(-1.0),
+        "terminated": np.bool_(seq % 10 == 9),
+    }
+
+
+def pump(
+    learner: LearnerEndpoint | None,
+    robot: RobotEndpoint,
+    until: Callable[[], bool],
+    received: list[int] | None = None,
+    timeout: float = 10.0,
+) -> None:
+    """Poll both ends until ``until()``; collect the learner's new ``seq``s in ``received``."""
+    deadline = time.monotonic() + timeout
+    while not until():
+        if time.monotonic() > deadline:
+            raise AssertionError("timed out")
+        if learner is not None:
+            for batch in learner.poll(0.005):
+                assert received is not None
+                assert batch.arrays["obs"].shape == (len(batch), 3)
+                assert np.array_equal(batch.arrays["obs"][:, 0], batch.arrays["seq"])
+                assert batch.arrays["seq"][0] == batch.first_seq
+                received.extend(batch.arrays["seq"].tolist())
+        else:
+            time.sleep(0.005)
+        robot.poll(0)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+# --- the wire format ---------------------------------------------------------------------------
+
+DTYPES = ["bool", "uint8", "int8", "uint16", "int16", "uint32", "int32", "uint64", "int64",
+          "float16", "float32", "float64"]
+
+
+def test_round_trip_keeps_every_dtype_shape_and_value() -> None:
+    rng = np.random.default_rng(0)
+    arrays = {d: (rng.normal(size=(2, 3)) * 50).astype(d) for d in DTYPES}
+    arrays["scalar"] = np.float64(3.5)
+    arrays["empty"] = np.zeros((0, 4), np.float32)
+    arrays["image"] = rng.integers(0, 255, size=(3, 84, 84), dtype=np.uint8)
+    arrays["big_endian"] = np.arange(5, dtype=">f8")
+    arrays["strided"] = np.arange(20, dtype=np.int32).reshape(4, 5)[:, ::2]
+    meta = {"persisted": 7, "incarnation": "ab12", "rate": 0.5, "flag": True, "none": None}
+    frames = [bytes(f) for f in encode(KEY, "policy", 42, arrays, meta)]
+    message = decode(KEY, frames)
+    assert (message.type, message.seq, message.meta) == ("policy", 42, meta)
+    assert list(message.arrays) == list(arrays)
+    for name, a in arrays.items():
+        got = message.arrays[name]
+        assert got.shape == np.shape(a) and np.array_equal(got, a), name
+        assert got.dtype == np.asarray(a).dtype.newbyteorder("="), name
+    assert message.arrays["float32"].flags.writeable
+
+
+def test_encode_refuses_what_cannot_cross_the_wire() -> None:
+    with pytest.raises(TypeError, match="cannot be sent"):
+        encode(KEY, "policy", 0, {"o": np.array([object()])})
+    with pytest.raises(TypeError, match="cannot be sent"):
+        encode(KEY, "policy", 0, {"c": np.zeros(2, np.complex64)})
+    with pytest.raises(ValueError, match="unknown message type"):
+        encode(KEY, "shell", 0)
+    with pytest.raises(ValueError, match="empty"):
+        token_key("")
+
+
+def signed(header: object, bodies: list[bytes] = (), key: bytes = KEY) -> list[bytes]:
+    """A correctly signed message with any header (what a buggy peer with the token sends)."""
+    h = msgpack.packb(header, use_bin_type=True)
+    return [wire._mac(key, [h, *bodies]), h, *bodies]
+
+
+def header(**changes: object) -> dict:
+    h = {"v": 1, "type": "transitions", "seq": 0, "meta": {}, "arrays": [["x", "<f4", [2]]]}
+    h.update(changes)
+    return h
+
+
+GOOD_BODY = np.zeros(2, np.float32).tobytes()
+
+MALFORMED = {
+    "one frame": [b"garbage"],
+    "header not msgpack": [wire._mac(KEY, [b"\xc1\xc1"]), b"\xc1\xc1"],
+    "header not a map": signed([1, 2, 3]),
+    "missing key": signed({"v": 1, "type": "ping", "seq": 0, "meta": {}}),
+    "extra key": signed({**header(), "pickle": b"x"}, [GOOD_BODY]),
+    "protocol version": signed(header(v=2), [GOOD_BODY]),
+    "unknown type": signed(header(type="exec"), [GOOD_BODY]),
+    "negative seq": signed(header(seq=-1), [GOOD_BODY]),
+    "float seq": signed(header(seq=1.0), [GOOD_BODY]),
+    "meta not scalar": signed(header(meta={"a": [1]}), [GOOD_BODY]),
+    "object dtype": signed(header(arrays=[["x", "|O", [2]]]), [GOOD_BODY]),
+    "native-order dtype": signed(header(arrays=[["x", "=f4", [2]]]), [GOOD_BODY]),
+    "negative dim": signed(header(arrays=[["x", "<f4", [-2]]]), [GOOD_BODY]),
+    "too many dims": signed(header(arrays=[["x", "<f4", [1] * 9]]), [b"\0" * 4]),
+    "bytes short": signed(header(arrays=[["x", "<f4", [3]]]), [GOOD_BODY]),
+    "huge shape": signed(header(arrays=[["x", "<f4", [2**62, 2**62]]]), [GOOD_BODY]),
+    "frame missing": signed(header(), []),
+    "extra frame": signed(header(), [GOOD_BODY, b"more"]),
+    "repeated name": signed(header(arrays=[["x", "<f4", [2]]] * 2), [GOOD_BODY] * 2),
+    "ext type": signed(header(seq=msgpack.ExtType(1, b"x")), [GOOD_BODY]),
+}
+
+
+@pytest.mark.parametrize("case", sorted(MALFORMED))
+def test_malformed_messages_raise_message_error(case: str) -> None:
+    with pytest.raises(MessageError):
+        decode(KEY, MALFORMED[case])
+
+
+def test_a_correct_handmade_message_passes_the_same_checks() -> None:
+    assert decode(KEY, signed(header(), [GOOD_BODY])).arrays["x"].tolist() == [0.0, 0.0]
+
+
+def test_unsigned_bad_token_and_altered_messages_fail_authentication() -> None:
+    frames = [bytes(f) for f in encode(KEY, "transitions", 0, {"x": np.arange(4.0)})]
+    with pytest.raises(AuthenticationError, match="not signed"):
+        decode(KEY, [b"", *frames[1:]])
+    with pytest.raises(AuthenticationError, match="bad signature"):
+        decode(token_key("wrong"), frames)
+    altered = [*frames[:2], b"\x01" + frames[2][1:]]
+    with pytest.raises(AuthenticationError, match="bad signature"):
+        decode(KEY, altered)
+    recut = [frames[0], frames[1] + frames[2][:1], frames[2][1:]]  # move a byte across frames
+    with pytest.raises(AuthenticationError):
+        decode(KEY, recut)
+
+
+def test_oversized_message_raises_before_anything_is_parsed() -> None:
+    frames = [bytes(f) for f in encode(KEY, "policy", 0, {"w": np.zeros(1000)})]
+    with pytest.raises(OversizedMessage):
+        decode(KEY, frames, max_message_bytes=4000)
+    assert decode(KEY, frames, max_message_bytes=9000).arrays["w"].shape == (1000,)
+    big_header = signed(header(meta={f"k{i}": "x" * 3000 for i in range(30)}), [GOOD_BODY])
+    with pytest.raises(OversizedMessage, match="header"):
+        decode(KEY, big_header)
+
+
+# --- streaming ---------------------------------------------------------------------------------
+
+
+def test_streamed_transitions_arrive_once_in_order_and_are_dropped_when_persisted() -> None:
+    with LearnerEndpoint.bind(LOOPBACK, TOKEN) as learner, \
+            RobotEndpoint.connect(learner.address, TOKEN) as robot:
+        received: list[int] = []
+        for seq in range(600):
+            assert robot.send(transition(seq)) == seq
+        pump(learner, robot, lambda: robot.transitions_acknowledged == 600, received)
+        assert received == list(range(600))
+        assert learner.transitions_received == robot.transitions_sent == 600
+        assert robot.unpersisted == 600  # received is not persisted: the robot keeps them all
+        learner.ack_persisted(450)
+        pump(learner, robot, lambda: robot.transitions_persisted == 450, received)
+        assert robot.unpersisted == 150
+        with pytest.raises(ValueError):
+            learner.ack_persisted(601)
+
+
+def test_learner_drops_duplicates_and_gaps_and_keeps_an_overlap_s_new_tail() -> None:
+    with LearnerEndpoint.bind(LOOPBACK, TOKEN) as learner:
+        peer = zmq.Context.instance().socket(zmq.DEALER)
+        peer.connect(learner.address)
+
+        def batch(first: int, n: int) -> None:
+            rows = np.arange(first, first + n)
+            peer.send_multipart(encode(KEY, "transitions", first, {"seq": rows}))
+
+        got: list[int] = []
+        for first, n in [(0, 10), (0, 10), (5, 10), (30, 5), (15, 5)]:
+            batch(first, n)
+            deadline = time.monotonic() + 5
+            while not peer.poll(0):  # every message is acknowledged, whatever it held
+                got += [s for b in learner.poll(0.01) for s in b.arrays["seq"].tolist()]
+                assert time.monotonic() < deadline
+            ack = decode(KEY, peer.recv_multipart())
+            assert ack.type == "ack" and ack.seq == learner.transitions_received
+        assert got == list(range(20))
+        assert learner.duplicates == 10 + 5
+        peer.close()
+
+
+def test_a_cut_link_loses_and_duplicates_nothing() -> None:
+    address = f"tcp://127.0.0.1:{free_port()}"
+    learner = LearnerEndpoint.bind(address, TOKEN)
+    robot = RobotEndpoint.connect(address, TOKEN, resend_after=0.2)
+    received: list[int] = []
+    for seq in range(100):
+        robot.send(transition(seq))
+    pump(learner, robot, lambda: robot.transitions_acknowledged == 100, received)
+
+    # The robot's socket closes with transitions queued in it (they are gone) and reopens.
+    for seq in range(100, 150):
+        robot.send(transition(seq))
+    robot.reconnect()
+    for seq in range(150, 200):
+        robot.send(transition(seq))
+    pump(learner, robot, lambda: robot.transitions_acknowledged == 200, received)
+    assert received == list(range(200))
+
+    # The learner's socket closes (its buffer lives on) while the robot keeps sending.
+    kept = learner.transitions_received
+    learner.close()
+    for seq in range(200, 260):
+        robot.send(transition(seq))
+        robot.poll(0)
+    learner = LearnerEndpoint.bind(address, TOKEN, resume_from=kept)
+    for seq in range(260, 300):
+        robot.send(transition(seq))
+    pump(learner, robot, lambda: robot.transitions_acknowledged == 300, received)
+    assert received == list(range(300))
+    assert learner.transitions_received == robot.transitions_sent == 300
+    assert learner.duplicates >= 0
+    robot.close()
+    learner.close()
+
+
+def test_a_killed_learner_resumes_and_the_robot_resends_what_it_had_not_persisted(
+    tmp_path: Path,
+) -> None:
+    address = f"tcp://127.0.0.1:{free_port()}"
+    script = Path(__file__).with_name("remote_learner.py")
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parents[1] / "src")}
+
+    def start_learner() -> subprocess.Popen:
+        (tmp_path / "listening").unlink(missing_ok=True)
+        proc = subprocess.Popen(
+            [sys.executable, str(script), address, TOKEN, str(tmp_path), "500", "64"], env=env
+        )
+        deadline = time.monotonic() + 20
+        while not (tmp_path / "listening").exists():
+            assert proc.poll() is None and time.monotonic() < deadline
+            time.sleep(0.02)
+        return proc
+
+    learner = start_learner()
+    robot = RobotEndpoint.connect(address, TOKEN, learner_timeout=0.5, resend_after=0.2)
+    try:
+        for seq in range(230):
+            robot.send(transition(seq))
+        # Wait until the learner has received everything but persisted only part of it.
+        pump(None, robot, lambda: robot.transitions_acknowledged == 230 and robot.unpersisted < 230)
+        assert robot.learner_alive()
+        learner.send_signal(signal.SIGKILL)
+        learner.wait()
+        persisted = len(np.load(tmp_path / "buffer.npy"))
+        assert 0 < persisted < 230  # so some received transitions died with the learner
+
+        for seq in range(230, 330):  # the robot keeps acting while the learner is down
+            robot.send(transition(seq))
+            robot.poll(0)
+        pump(None, robot, lambda: not robot.learner_alive())
+        assert robot.unpersisted >= 330 - persisted  # it kept everything not persisted
+
+        learner = start_learner()  # the restart resumes from buffer.npy
+        for seq in range(330, 500):
+            robot.send(transition(seq))
+        pump(None, robot, lambda: (tmp_path / "done").exists() and robot.unpersisted == 0)
+        buffer = np.load(tmp_path / "buffer.npy")
+        assert buffer.tolist() == list(range(500))  # nothing lost, nothing twice
+        learner_json = (tmp_path / "learner.json").read_text()
+        assert f'"transitions_received": {robot.transitions_sent}' in learner_json
+        assert robot.learner_alive()
+    finally:
+        robot.close()
+        learner.kill()
+        learner.wait()
+
+
+def test_a_learner_restarted_without_its_checkpoint_is_reported() -> None:
+    address = f"tcp://127.0.0.1:{free_port()}"
+    learner = LearnerEndpoint.bind(address, TOKEN)
+    robot = RobotEndpoint.connect(address, TOKEN)
+    for seq in range(50):
+        robot.send(transition(seq))
+    pump(learner, robot, lambda: robot.transitions_acknowledged == 50, [])
+    learner.ack_persisted(50)
+    pump(learner, robot, lambda: robot.transitions_persisted == 50, [])
+    learner.close()
+    learner = LearnerEndpoint.bind(address, TOKEN)  # forgot --resume: it holds nothing
+    with pytest.raises(TransportError, match="without --resume"):
+        pump(learner, robot, lambda: False, [], timeout=5)
+    robot.close()
+    learner.close()
+
+
+# --- authentication and bad peers --------------------------------------------------------------
+
+
+def test_bad_peers_are_rejected_and_logged_while_the_good_peer_keeps_working(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    limit = 256 * 1024
+    learner = LearnerEndpoint.bind(LOOPBACK, TOKEN, max_message_bytes=limit)
+    robot = RobotEndpoint.connect(learner.address, TOKEN, max_message_bytes=limit)
+    context = zmq.Context.instance()
+    bad = []
+    for _ in range(5):
+        s = context.socket(zmq.DEALER)
+        s.setsockopt(zmq.LINGER, 0)
+        s.connect(learner.address)
+        bad.append(s)
+    stranger, vandal, tamperer, flooder, giant = bad
+    good = [bytes(f) for f in encode(KEY, "transitions", 0, {"seq": np.arange(5)})]
+    half = np.zeros(limit // 8 // 2 + 100)  # each frame fits, both together do not
+    attacks = [
+        (stranger, [bytes(f) for f in encode(token_key("guess"), "ping", 0)]),  # wrong token
+        (stranger, good[1:]),  # unsigned
+        (vandal, [b"\x00" * 32, b"\xff" * 40]),  # garbage
+        (vandal, [b"x"]),
+        (tamperer, [*good[:2], b"\x01" + good[2][1:]]),  # a captured message, altered
+        (flooder, [bytes(f) for f in encode(KEY, "policy", 0, {"a": half, "b": half})]),
+    ]
+    caplog.set_level(logging.WARNING, logger="mintime.remote")
+    received: list[int] = []
+    for seq in range(120):
+        robot.send(transition(seq))
+        if seq % 20 == 0:
+            for sock, frames in attacks:
+                sock.send_multipart(frames)
+        if seq % 40 == 0:  # a frame over the limit: ZeroMQ drops that peer's connection
+            giant.send_multipart([np.zeros(limit // 8 + 1).tobytes()])
+        pump(learner, robot, lambda s=seq: robot.transitions_acknowledged == s + 1, received)
+    pump(learner, robot, lambda: learner.rejected >= 6 * 6, received)
+    time.sleep(0.1)
+    learner.poll(0.05)
+    assert received == list(range(120))
+    assert learner.transitions_received == robot.transitions_sent == 120
+    assert learner.rejected == 6 * 6  # every attack that reached it, and nothing else
+    assert robot.learner_alive() and robot.rejected == 0
+    for sock in bad:  # no bad peer got an answer
+        assert not sock.poll(0)
+    logged = [r.getMessage() for r in caplog.records]
+    assert any("bad signature" in m for m in logged)
+    assert any("not signed" in m for m in logged)
+    assert any("exceeds the maximum" in m for m in logged)
+    for sock in bad:
+        sock.close()
+    robot.close()
+    learner.close()
+
+
+def test_rejections_are_logged_sparsely(caplog: pytest.LogCaptureFixture) -> None:
+    with LearnerEndpoint.bind(LOOPBACK, TOKEN) as learner:
+        peer = zmq.Context.instance().socket(zmq.DEALER)
+        peer.connect(learner.address)
+        caplog.set_level(logging.WARNING, logger="mintime.remote")
+        for _ in range(150):
+            peer.send_multipart([b"junk"])
+        deadline = time.monotonic() + 5
+        while learner.rejected < 150:
+            learner.poll(0.01)
+            assert time.monotonic() < deadline
+        assert len(caplog.records) == 3  # the 1st, 10th and 100th
+        peer.close()
+
+
+def test_user_errors_for_bad_addresses() -> None:
+    with LearnerEndpoint.bind(LOOPBACK, TOKEN) as learner, \
+            pytest.raises(UserError, match="cannot listen"):
+        LearnerEndpoint.bind(learner.address, TOKEN)  # already in use
+    with pytest.raises(UserError, match="cannot connect"):
+        RobotEndpoint.connect("nonsense", TOKEN)
+
+
+# --- policies ----------------------------------------------------------------------------------
+
+
+def test_newest_policy_wins_and_outlives_the_learner() -> None:
+    learner = LearnerEndpoint.bind(LOOPBACK, TOKEN)
+    address = learner.address
+    robot = RobotEndpoint.connect(address, TOKEN, learner_timeout=0.5)
+    weights = {v: {"layer.weight": np.full((4, 3), v, np.float32), "layer.bias": np.arange(v)}
+               for v in range(1, 7)}
+    for v in (1, 2, 3):  # published before the robot is heard from: only the newest counts
+        learner.publish_policy(v, weights[v])
+    assert robot.latest_policy() is None
+    pump(learner, robot, lambda: robot.latest_policy() is not None, [])
+    policy = robot.latest_policy()
+    assert policy.version == 3
+    assert all(np.array_equal(policy.arrays[k], weights[3][k]) for k in weights[3])
+
+    learner.publish_policy(5, weights[5])
+    pump(learner, robot, lambda: robot.latest_policy().version == 5, [])
+    learner.publish_policy(4, weights[4])  # an older version arriving later is ignored
+    deadline = time.monotonic() + 0.3
+    while time.monotonic() < deadline:
+        learner.poll(0.01)
+        assert robot.poll(0) is None
+    assert robot.latest_policy().version == 5
+    assert np.array_equal(robot.latest_policy().arrays["layer.bias"], np.arange(5))
+
+    learner.close()  # no learner: the robot keeps its policy and reports the loss
+    assert robot.learner_alive()
+    pump(None, robot, lambda: not robot.learner_alive(), timeout=3)
+    assert robot.latest_policy().version == 5
+
+    learner = LearnerEndpoint.bind(address, TOKEN)  # a new learner is picked up
+    learner.publish_policy(6, weights[6])
+    pump(learner, robot, lambda: robot.latest_policy().version == 6, [])
+    assert robot.learner_alive()
+    robot.close()
+    learner.close()
