@@ -103,6 +103,18 @@ def _print_summary(run_dir: Path) -> None:
     for key in ("step", "env_steps", "episodes", "updates", "wall_time", "steps_per_second",
                 "final_return_mean", "success_rate"):
         print(f"  {key:<18} {show(summary[key])}")
+    timing = summary.get("timing")
+    if timing and timing["cycles"]:
+        ms = {k: None if timing[k] is None else timing[k] * 1e3 for k in
+              ("cycle_time_p50", "cycle_time_p99", "cycle_time_max", "latency_p99")}
+        dt = f"dt {timing['dt'] * 1e3:g} ms" if timing["dt"] else "no clock"
+        print(f"  {'cycle time (ms)':<18} p50 {show(ms['cycle_time_p50'])}  p99 "
+              f"{show(ms['cycle_time_p99'])}  max {show(ms['cycle_time_max'])}  ({dt})")
+        print(f"  {'over-runs':<18} {timing['overruns']:,} of {timing['cycles']:,} cycles "
+              f"(> {timing['overrun_tolerance'] * 1e3:g} ms late); latency p99 "
+              f"{show(ms['latency_p99'])} ms")
+    if summary.get("learner_updates_per_second") is not None:
+        print(f"  {'learner updates/s':<18} {show(summary['learner_updates_per_second'])}")
     print(f"results: {run_dir}/ (summary.json, episodes.csv, metrics.csv, "
           f"learning_curve.png, snapshots/, checkpoints/, tb/)")
 

@@ -78,6 +78,21 @@ class TrainConfig(SACConfig):
     auto_time_limit: dict[str, Any] | None = None
     #: torch intra-op threads; None keeps torch's default (the machine's cores).
     threads: int | None = None
+    # Real-time learning (issue 7, docs/realtime.md).
+    #: sync (learner between steps), async (learner in its own process), eval (act with
+    #: --policy, no learning). remote-local and remote: not yet available.
+    mode: str = "sync"
+    #: Run each control cycle at a fixed period dt (seconds), with over-runs counted.
+    realtime: bool = False
+    dt: float = 0.04
+    #: Env steps per control cycle, all with the cycle's action (one transition per cycle).
+    action_repeat: int = 1
+    #: Async mode: the learner's cap on updates per transition (0.5: one every 2 env steps).
+    max_updates_per_step: float = 0.5
+    #: Async mode: torch threads of the learner process; None: the machine's cores - 1 (>= 1).
+    learner_threads: int | None = None
+    #: Eval mode: the snapshot (snapshots/step_N.pt) to act with.
+    policy: str | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -107,6 +122,21 @@ class TrainConfig(SACConfig):
             raise UserError(f"device must be cpu, cuda or auto, got {self.device!r}")
         if self.threads is not None and self.threads <= 0:
             raise UserError(f"threads must be positive, got {self.threads}")
+        if self.mode in ("remote-local", "remote"):
+            raise UserError(f"mode {self.mode} is not available yet; use sync, async or eval")
+        if self.mode not in ("sync", "async", "eval"):
+            raise UserError(f"unknown mode {self.mode!r}; use sync, async or eval")
+        if self.mode == "eval" and not self.policy:
+            raise UserError("--mode eval needs --policy PATH (a snapshots/step_N.pt file)")
+        if not self.dt > 0:
+            raise UserError(f"dt must be positive (seconds), got {self.dt}")
+        if self.action_repeat < 1:
+            raise UserError(f"action_repeat must be at least 1, got {self.action_repeat}")
+        if not self.max_updates_per_step > 0:
+            raise UserError(f"max_updates_per_step must be positive, got "
+                            f"{self.max_updates_per_step}")
+        if self.learner_threads is not None and self.learner_threads <= 0:
+            raise UserError(f"learner_threads must be positive, got {self.learner_threads}")
 
     def env_options(self) -> dict[str, Any]:
         """The options `mintime.make` takes for this run's formulation and env."""
@@ -288,7 +318,7 @@ def flag_values(args: argparse.Namespace) -> dict[str, Any]:
         for name in ("actor_lr", "critic_lr", "alpha_lr"):
             out.setdefault(name, lr)
     # A flag's value is text: a string field takes it as written.
-    for name in ("env", "formulation", "device"):
+    for name in ("env", "formulation", "device", "mode", "policy"):
         if name in given:
             out[name] = given[name]
     return out

@@ -419,6 +419,9 @@ def check_task(config: TrainConfig) -> None:
         curriculum = parse_curriculum(config.curriculum)
         curriculum.apply(env, 0)  # a UserError if the env has no such goal parameter
         curriculum.apply(env, curriculum.steps)
+    from mintime.async_loop import check_mode
+
+    check_mode(config, env)  # what --mode async / eval cannot do with this task
     env.close()
 
 
@@ -455,7 +458,7 @@ def train(config: TrainConfig, run_dir: str | Path, quiet: bool = False) -> int:
     """Start a new run in `run_dir` (refused if it exists)."""
     run = RunDir.create(run_dir, config)
     config = choose_time_limit(config, run)
-    return Trainer(config, run, quiet).train()
+    return _trainer_class(config)(config, run, quiet).train()
 
 
 def resume(run_dir: str | Path, steps: int | None = None, quiet: bool = False) -> int:
@@ -470,4 +473,11 @@ def resume(run_dir: str | Path, steps: int | None = None, quiet: bool = False) -
     if state is None:
         print(f"warning: {run.path} has no checkpoint; starting it again from step 0",
               file=sys.stderr)
-    return Trainer(config, run, quiet).train(state, resuming=True)
+    return _trainer_class(config)(config, run, quiet).train(state, resuming=True)
+
+
+def _trainer_class(config: TrainConfig) -> type[Trainer]:
+    """Trainer itself, or the real-time / async / eval loop built on it (async_loop.py)."""
+    from mintime.async_loop import trainer_class
+
+    return trainer_class(config)

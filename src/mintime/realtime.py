@@ -1,0 +1,122 @@
+"""The real-time clock: a fixed control period, and an honest account of every late cycle.
+
+The timing contract (after SenseAct): a task runs at a fixed period `dt`. Cycle k is scheduled
+at `t0 + k * dt`; :meth:`Rate.wait_next` sleeps until shortly before that moment and then
+busy-waits to it (`time.sleep` alone wakes up anywhere from 50 us to milliseconds late). A
+cycle that starts more than `tolerance` (1 ms) after its scheduled time is an *over-run*: it is
+counted, its lateness is kept, and it is reported (never silent).
+
+After an over-run the schedule keeps its grid when the cycle is less than one period late (the
+next cycle is simply shorter); when a whole period or more was missed, the grid is re-anchored
+on the late start, so the loop never runs a burst of back-to-back cycles to "catch up" (on a
+robot that would send a burst of actions).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+#: A cycle that starts later than this after its scheduled time is an over-run (issue 7).
+OVERRUN_TOLERANCE = 0.001
+#: How long before a cycle the loop stops sleeping and starts busy-waiting.
+SPIN_SECONDS = 0.002
+TIMING_COLUMNS = ("step", "scheduled", "actual", "latency")
+
+
+@dataclass(frozen=True)
+class Tick:
+    """One cycle's start: its index, scheduled and actual start (perf_counter seconds)."""
+
+    index: int
+    scheduled: float
+    actual: float
+
+    @property
+    def lateness(self) -> float:
+        return self.actual - self.scheduled
+
+
+class Rate:
+    """A fixed-period scheduler: ``wait_next()`` returns when the next cycle is due.
+
+    >>> rate = Rate(0.01)
+    >>> tick = rate.wait_next()   # the first cycle starts now
+    >>> tick = rate.wait_next()   # ... and this one 10 ms after it
+    """
+
+    def __init__(self, dt: float, tolerance: float = OVERRUN_TOLERANCE,
+                 spin: float = SPIN_SECONDS) -> None:
+        if not dt > 0:
+            raise ValueError(f"dt must be positive, got {dt}")
+        self.dt = float(dt)
+        self.tolerance = float(tolerance)
+        self.spin = float(spin)
+        self.overruns = 0
+        self.cycles = 0
+        self._next: float | None = None
+
+    def restart(self) -> None:
+        """The next cycle starts immediately and the grid is anchored there."""
+        self._next = None
+
+    def wait_next(self) -> Tick:
+        now = time.perf_counter()
+        if self._next is None:
+            self._next = now
+        target = self._next
+        if now < target:
+            if target - now > self.spin:
+                time.sleep(target - now - self.spin)
+            while (now := time.perf_counter()) < target:
+                pass
+        tick = Tick(self.cycles, target, now)
+        self.cycles += 1
+        if tick.lateness > self.tolerance:
+            self.overruns += 1
+        # Keep the grid unless a whole period was missed; then re-anchor (no catch-up burst).
+        self._next = target + self.dt if now < target + self.dt else now + self.dt
+        return tick
+
+
+class TimingStats:
+    """Cycle starts and latencies of one session, and their percentiles for the summary."""
+
+    def __init__(self, dt: float | None, tolerance: float = OVERRUN_TOLERANCE) -> None:
+        self.dt = dt
+        self.tolerance = tolerance
+        self.actual: list[float] = []
+        self.lateness: list[float] = []
+        self.latency: list[float] = []
+
+    def add(self, tick: Tick, latency: float) -> None:
+        self.actual.append(tick.actual)
+        self.lateness.append(tick.lateness)
+        self.latency.append(latency)
+
+    def summary(self) -> dict[str, Any]:
+        """Cycle time (between consecutive cycle starts), lateness and latency percentiles
+        (seconds), and the over-runs (cycles that started more than `tolerance` late)."""
+        lateness = np.asarray(self.lateness)
+        cycle = np.diff(np.asarray(self.actual))
+        latency = np.asarray(self.latency)
+
+        def pct(values: np.ndarray, q: float) -> float | None:
+            return float(np.percentile(values, q)) if values.size else None
+
+        overruns = int((lateness > self.tolerance).sum()) if self.dt is not None else 0
+        return {
+            "dt": self.dt,
+            "cycles": int(lateness.size),
+            "cycle_time_p50": pct(cycle, 50), "cycle_time_p99": pct(cycle, 99),
+            "cycle_time_max": float(cycle.max()) if cycle.size else None,
+            "lateness_p99": pct(lateness, 99),
+            "lateness_max": float(lateness.max()) if lateness.size else None,
+            "latency_p50": pct(latency, 50), "latency_p99": pct(latency, 99),
+            "overruns": overruns,
+            "overrun_fraction": overruns / lateness.size if lateness.size else 0.0,
+            "overrun_tolerance": self.tolerance,
+        }

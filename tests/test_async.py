@@ -1,0 +1,122 @@
+"""`--mode async` (a real learner process) and `--mode eval`, and their bad input."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from mintime.async_loop import SharedPolicy
+from mintime.cli import main
+
+FAST = ["--env", "dot-reacher-easy", "--env-kwargs", "pos_tolerance:0.5", "vel_tolerance:0.3",
+        "--time-limit", "20", "--hidden", "16,16", "--warmup", "100", "--batch-size", "32",
+        "--threads", "1", "--learner-threads", "1", "--quiet"]
+
+
+def read_rows(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_shared_policy_copies_only_new_complete_versions():
+    source = [torch.randn(3, 4), torch.randn(4)]
+    shared = SharedPolicy(source)
+    target = [torch.zeros(3, 4), torch.zeros(4)]
+    assert shared.read_into(target, 0) == 0 and not target[0].any()  # nothing published
+    shared.publish(source)
+    version = shared.read_into(target, 0)
+    assert version == 2 and torch.equal(target[0], source[0]) and torch.equal(target[1],
+                                                                             source[1])
+    shared.version += 1  # a writer in the middle of a copy: the reader keeps what it has
+    source[0].add_(1.0)
+    shared.flat[:12] = source[0].reshape(-1)
+    assert shared.read_into(target, version) == version
+    assert not torch.equal(target[0], source[0])
+
+
+@pytest.fixture(scope="module")
+def async_run(tmp_path_factory) -> Path:
+    run = tmp_path_factory.mktemp("async") / "run"
+    assert main(["train", *FAST, "--mode", "async", "--steps", "2000",
+                 "--checkpoint-every", "1000", "--save-every", "1000", "--log-every", "250",
+                 "--run-dir", str(run)]) == 0
+    return run
+
+
+def test_async_training_updates_in_the_learner_with_finite_losses(async_run):
+    summary = json.loads((async_run / "summary.json").read_text())
+    assert summary["mode"] == "async"
+    assert summary["transitions_received"] == summary["env_steps"]
+    # The learner's cap: at most 0.5 updates per transition after the warm-up.
+    assert 0 < summary["updates"] <= 0.5 * (summary["env_steps"] - 100 + 1)
+    assert summary["learner_updates_per_second"] > 0
+    trained = [r for r in read_rows(async_run / "metrics.csv") if r["critic_loss"]]
+    assert trained and all(np.isfinite(float(r[k])) for r in trained
+                           for k in ("critic_loss", "actor_loss", "alpha"))
+    # The actor acts with the learner's weights: the snapshot's actor is no longer the
+    # initial one (whose output layer is zero).
+    snapshot = torch.load(async_run / "snapshots" / f"step_{summary['step']}.pt",
+                          weights_only=False)
+    last_weight = [v for k, v in snapshot["policy"]["actor"].items() if "weights" in k][-1]
+    assert last_weight.abs().sum() > 0
+    assert len(read_rows(async_run / "timing.csv")) == summary["env_steps"]
+
+
+def test_async_resume_continues_the_learner_state(async_run, tmp_path):
+    import shutil
+
+    run = tmp_path / "resumed"
+    shutil.copytree(async_run, run)
+    before = json.loads((run / "summary.json").read_text())
+    assert main(["train", "--resume", str(run), "--steps", "3000", "--quiet"]) == 0
+    after = json.loads((run / "summary.json").read_text())
+    assert after["step"] >= 3000 and after["env_steps"] > before["env_steps"]
+    # The buffer's history and the update count went on from the checkpoint.
+    assert after["transitions_received"] == after["env_steps"]
+    assert after["updates"] > before["updates"]
+    steps = [int(r["step"]) for r in read_rows(run / "episodes.csv")]
+    assert steps == sorted(steps)
+
+
+def test_eval_mode_acts_with_a_snapshot_and_learns_nothing(async_run, tmp_path):
+    snapshot = sorted((async_run / "snapshots").glob("*.pt"))[-1]
+    run = tmp_path / "eval"
+    assert main(["train", *FAST, "--mode", "eval", "--policy", str(snapshot), "--steps", "400",
+                 "--realtime", "--dt", "0.002", "--run-dir", str(run)]) == 0
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["updates"] == 0 and summary["policy"] == str(snapshot)
+    for name in ("episodes.csv", "timing.csv", "summary.json"):
+        assert (run / name).is_file()
+    assert len(read_rows(run / "timing.csv")) == summary["env_steps"]
+    assert not list((run / "checkpoints").glob("*.pt"))
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["--mode", "fast"], "unknown mode"),
+    (["--mode", "remote"], "not available yet"),
+    (["--mode", "remote-local"], "not available yet"),
+    (["--mode", "eval"], "needs --policy"),
+    (["--mode", "eval", "--policy", "/nonexistent/step_1.pt"], "no such snapshot"),
+    (["--mode", "async", "--max-updates-per-step", "0"], "max_updates_per_step"),
+    (["--mode", "async", "--learner-threads", "0"], "learner_threads"),
+])
+def test_bad_mode_input_is_one_line_and_exit_2(tmp_path, capsys, args, message):
+    run = tmp_path / "r"
+    assert main(["train", *FAST, *args, "--run-dir", str(run)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and message in err
+    assert not run.exists()
+
+
+def test_eval_policy_that_does_not_fit_the_task_exit_2(async_run, tmp_path, capsys):
+    snapshot = sorted((async_run / "snapshots").glob("*.pt"))[-1]
+    run = tmp_path / "r"
+    assert main(["train", "--env", "reacher-easy", "--mode", "eval", "--policy",
+                 str(snapshot), "--quiet", "--run-dir", str(run)]) == 2
+    assert "do not fit" in capsys.readouterr().err
+    assert not run.exists()

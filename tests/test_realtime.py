@@ -1,0 +1,121 @@
+"""The real-time clock (real time, real sleeps) and `mintime train --realtime`'s timing.csv."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mintime.cli import main
+from mintime.realtime import TIMING_COLUMNS, Rate, TimingStats
+
+FAST = ["--env", "dot-reacher-easy", "--env-kwargs", "pos_tolerance:0.5", "vel_tolerance:0.3",
+        "--time-limit", "20", "--hidden", "16,16", "--warmup", "100", "--batch-size", "32",
+        "--threads", "1", "--quiet"]
+
+
+def read_rows(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_rate_holds_a_10ms_period():
+    rate, stats = Rate(0.01), TimingStats(0.01)
+    for _ in range(200):
+        stats.add(rate.wait_next(), 0.0)
+    summary = stats.summary()
+    assert summary["cycles"] == 200
+    # The grid: every cycle is scheduled exactly dt after the previous one.
+    assert summary["cycle_time_p50"] == pytest.approx(0.01, abs=2e-4)
+    # Most cycles start on time even on a busy machine; the tail depends on whether other
+    # processes hold the cores (then the scheduler can preempt the busy-wait for a slice).
+    assert np.median(stats.lateness) < 0.001
+    assert rate.overruns == summary["overruns"]
+    if os.getloadavg()[0] < 0.75 * (os.cpu_count() or 1):  # the cores are not oversubscribed
+        assert summary["lateness_p99"] < 0.002 and rate.overruns <= 4
+    total = stats.actual[-1] - stats.actual[0]
+    assert total == pytest.approx(199 * 0.01, abs=0.01)
+
+
+def test_an_injected_sleep_is_an_overrun_and_the_grid_reanchors():
+    rate, stats = Rate(0.01), TimingStats(0.01)
+    for i in range(30):
+        tick = rate.wait_next()
+        stats.add(tick, 0.0)
+        if i in (10, 20):
+            time.sleep(0.035)  # misses three and a half periods
+    assert rate.overruns >= 2
+    late = np.asarray(stats.lateness)
+    assert late[11] > 0.02 and late[21] > 0.02
+    # No catch-up burst: the cycle after a late one comes a full period later.
+    cycle = np.diff(stats.actual)
+    assert cycle[11] == pytest.approx(0.01, abs=1.5e-3)
+    assert stats.summary()["overruns"] == rate.overruns
+
+
+def test_rate_rejects_a_non_positive_period():
+    with pytest.raises(ValueError, match="dt"):
+        Rate(0.0)
+
+
+def test_realtime_training_writes_timing_csv_and_summary(tmp_path, capsys):
+    run = tmp_path / "rt"
+    assert main(["train", *FAST, "--steps", "300", "--realtime", "--dt", "0.01",
+                 "--run-dir", str(run)]) == 0
+    out = capsys.readouterr().out
+    assert "cycle time (ms)" in out and "over-runs" in out
+    rows = read_rows(run / "timing.csv")
+    assert tuple(rows[0]) == TIMING_COLUMNS
+    summary = json.loads((run / "summary.json").read_text())
+    assert len(rows) == summary["env_steps"] == summary["timing"]["cycles"]
+    scheduled = np.array([float(r["scheduled"]) for r in rows])
+    actual = np.array([float(r["actual"]) for r in rows])
+    latency = np.array([float(r["latency"]) for r in rows])
+    assert np.all(actual >= scheduled - 1e-6) and np.all(latency > 0)
+    assert np.median(np.diff(actual)) == pytest.approx(0.01, abs=5e-4)
+    overruns = int((actual - scheduled > 0.001 + 1e-6).sum())
+    assert abs(summary["timing"]["overruns"] - overruns) <= 1  # (CSV rounds to 1 us)
+    assert summary["timing"]["dt"] == 0.01 and summary["updates"] > 0
+
+
+def test_realtime_sync_training_makes_the_same_episodes_as_plain_sync(tmp_path):
+    """The real-time loop changes when cycles start, not what is computed."""
+    args = [*FAST, "--steps", "400"]
+    assert main(["train", *args, "--run-dir", str(tmp_path / "plain")]) == 0
+    assert main(["train", *args, "--realtime", "--dt", "0.002",
+                 "--run-dir", str(tmp_path / "rt")]) == 0
+
+    def episodes(name):
+        return [{k: v for k, v in r.items() if k != "wall_time"}
+                for r in read_rows(tmp_path / name / "episodes.csv")]
+
+    assert episodes("plain") == episodes("rt") and len(episodes("plain")) > 3
+
+
+def test_action_repeat_steps_the_env_k_times_per_cycle(tmp_path):
+    run = tmp_path / "repeat"
+    assert main(["train", *FAST, "--steps", "300", "--action-repeat", "3",
+                 "--run-dir", str(run)]) == 0
+    rows = read_rows(run / "timing.csv")
+    summary = json.loads((run / "summary.json").read_text())
+    # Three env steps per cycle, fewer when an episode (or sub-episode) ends first.
+    assert summary["env_steps"] / 3 <= len(rows) < summary["env_steps"]
+    assert summary["timing"]["dt"] is None and summary["timing"]["overruns"] == 0
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["--dt", "0"], "dt must be positive"),
+    (["--dt", "-0.04", "--realtime"], "dt must be positive"),
+    (["--action-repeat", "0"], "action_repeat"),
+])
+def test_bad_timing_input_is_one_line_and_exit_2(tmp_path, capsys, args, message):
+    run = tmp_path / "r"
+    assert main(["train", *FAST, *args, "--run-dir", str(run)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and message in err
+    assert not run.exists()
