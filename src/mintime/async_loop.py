@@ -27,6 +27,7 @@ order as the plain Trainer.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import queue
@@ -46,12 +47,15 @@ from mintime.realtime import TIMING_COLUMNS, Rate, Tick, TimingStats
 
 #: Seconds the actor waits for the learner's state at a checkpoint before declaring it dead.
 STATE_TIMEOUT = 300.0
+#: The learner process runs this much nicer than the actor (a lower scheduling priority).
+LEARNER_NICENESS = 10
 #: The statistics tensor the learner shares: [updates, diverged, metric count, metric sums...,
 #: seconds spent updating, transitions received].
 _UPDATES, _DIVERGED, _COUNT, _SUMS = 0, 1, 2, 3
 _BUSY = _SUMS + len(METRIC_KEYS)
 _RECEIVED = _BUSY + 1
-_STATS_SIZE = _RECEIVED + 1
+_ACTIVE = _RECEIVED + 1  # seconds from this session's first update to its latest
+_STATS_SIZE = _ACTIVE + 1
 
 
 def trainer_class(config: TrainConfig) -> type[Trainer]:
@@ -279,6 +283,9 @@ def learner_main(config_dict: dict[str, Any], init: dict[str, Any] | None, trans
     # The terminal's Ctrl-C reaches the whole process group: the actor decides when to stop.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    # Background work: when the cores are contended the actor's cycle wins, not an update.
+    with contextlib.suppress(OSError):
+        os.nice(LEARNER_NICENESS)
     config = TrainConfig.from_dict(config_dict)
     torch.set_flush_denormal(True)
     torch.set_num_threads(learner_threads(config))
@@ -297,6 +304,7 @@ def learner_main(config_dict: dict[str, Any], init: dict[str, Any] | None, trans
     replies.put({"ready": True})
     keys = METRIC_KEYS
     diverged = False
+    first_update: float | None = None
     while True:
         if received >= config.warmup and len(buffer) >= config.batch_size and not diverged:
             allowed = math.floor(config.max_updates_per_step * (received - config.warmup + 1))
@@ -322,6 +330,8 @@ def learner_main(config_dict: dict[str, Any], init: dict[str, Any] | None, trans
             continue
         if updates < allowed:
             start = time.perf_counter()
+            if first_update is None:
+                first_update = start
             metrics = agent.update(buffer.sample(config.batch_size))
             values = torch.stack([metrics[k] for k in keys]).double().cpu()
             updates += 1
@@ -333,7 +343,9 @@ def learner_main(config_dict: dict[str, Any], init: dict[str, Any] | None, trans
                 stats[_SUMS:_BUSY] += values
                 stats[_COUNT] += 1
             stats[_UPDATES] = updates
-            stats[_BUSY] += time.perf_counter() - start
+            now = time.perf_counter()
+            stats[_BUSY] += now - start
+            stats[_ACTIVE] = now - first_update
         elif os.getppid() != parent:  # the actor is gone
             return
 
@@ -448,18 +460,17 @@ class AsyncTrainer(RealtimeTrainer):
 
     def summary(self) -> dict[str, Any]:
         out = super().summary()
-        elapsed = time.perf_counter() - self._learner_start[0]
         busy = float(self._stats[_BUSY]) - self._learner_start[1]
+        active = float(self._stats[_ACTIVE])
         updates = int(self._stats[_UPDATES])
-        session_updates = updates - (self._first_updates if hasattr(self, "_first_updates")
-                                     else 0)
+        session_updates = updates - getattr(self, "_first_updates", 0)
         out["updates"] = updates
         out["transitions_received"] = int(self._stats[_RECEIVED])
         out["learner_threads"] = learner_threads(self.config)
         out["max_updates_per_step"] = self.config.max_updates_per_step
-        # Updates per second of wall time, and per second the learner spent updating
-        # (its capacity when the cap does not hold it back).
-        out["learner_updates_per_second"] = session_updates / elapsed if elapsed else None
+        # This session's updates per second from the learner's first update to its last, and
+        # per second spent inside updates (its capacity when the cap does not hold it back).
+        out["learner_updates_per_second"] = session_updates / active if active else None
         out["learner_busy_updates_per_second"] = session_updates / busy if busy else None
         return out
 
