@@ -446,6 +446,8 @@ class AsyncTrainer(RealtimeTrainer):
         state["agent"] = learner["agent"]
         state["buffer"] = learner["buffer"]
         state["learner"] = {"updates": learner["updates"], "received": learner["received"]}
+        # The actor's exploration noise is its own generator's (the learner's agent never acts).
+        state["actor_act_gen"] = self.agent._act_gen.get_state()
         return state
 
     def _log_metrics(self) -> None:
@@ -477,7 +479,7 @@ class AsyncTrainer(RealtimeTrainer):
     def _restore(self, state: dict[str, Any]) -> None:
         super()._restore(state)
         self._first_updates = state["learner"]["updates"]
-        self._version = -1  # take the learner's first publication
+        self.agent._act_gen.set_state(state["actor_act_gen"])
 
 
 class _suppress_empty:
