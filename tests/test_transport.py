@@ -5,12 +5,14 @@ Real ZeroMQ sockets on 127.0.0.1 throughout; the learner-crash test kills a real
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -267,6 +269,84 @@ def test_a_cut_link_loses_and_duplicates_nothing() -> None:
     learner.close()
 
 
+class Relay:
+    """A TCP relay on loopback standing in for a flaky link between robot and learner.
+
+    While ``blackhole`` is set it swallows the robot's bytes (as a dying link does); `cut`
+    drops every connection, and both ZeroMQ ends reconnect through the relay by themselves.
+    """
+
+    def __init__(self, upstream_port: int) -> None:
+        self.upstream_port = upstream_port
+        self.listener = socket.create_server(("127.0.0.1", 0))
+        self.port = self.listener.getsockname()[1]
+        self.blackhole = False
+        self.connections: list[socket.socket] = []
+        self.lock = threading.Lock()
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self) -> None:
+        while True:
+            try:
+                client, _ = self.listener.accept()
+            except OSError:
+                return
+            upstream = socket.create_connection(("127.0.0.1", self.upstream_port))
+            with self.lock:
+                self.connections += [client, upstream]
+            threading.Thread(target=self._copy, args=(client, upstream, True), daemon=True).start()
+            threading.Thread(target=self._copy, args=(upstream, client, False), daemon=True).start()
+
+    def _copy(self, source: socket.socket, sink: socket.socket, to_learner: bool) -> None:
+        try:
+            while data := source.recv(4096):
+                if not (to_learner and self.blackhole):
+                    sink.sendall(data)
+        except OSError:
+            pass
+        finally:  # closed here, not in cut(): close() would not wake a thread blocked in recv
+            source.close()
+            sink.close()
+
+    def cut(self) -> None:
+        with self.lock:
+            for s in self.connections:
+                with contextlib.suppress(OSError):
+                    s.shutdown(socket.SHUT_RDWR)
+            self.connections.clear()
+
+    def close(self) -> None:
+        self.cut()
+        self.listener.close()
+
+
+def test_a_link_that_drops_mid_stream_is_recovered_by_resending() -> None:
+    learner = LearnerEndpoint.bind(LOOPBACK, TOKEN)
+    relay = Relay(int(learner.address.rsplit(":", 1)[1]))
+    robot = RobotEndpoint.connect(f"tcp://127.0.0.1:{relay.port}", TOKEN, resend_after=0.3)
+    received: list[int] = []
+    try:
+        for seq in range(400):
+            robot.send(transition(seq))
+            if seq % 100 == 40:
+                relay.blackhole = True  # what the robot sends now is lost
+            if seq % 100 == 60:
+                relay.cut()
+                relay.blackhole = False
+            for batch in learner.poll(0):
+                received.extend(batch.arrays["seq"].tolist())
+            robot.poll(0)
+            time.sleep(0.001)
+        pump(learner, robot, lambda: robot.transitions_acknowledged == 400, received)
+        assert received == list(range(400))
+        assert learner.transitions_received == robot.transitions_sent == 400
+        assert robot.retransmitted >= 4 * 20  # everything swallowed went again
+    finally:
+        relay.close()
+        robot.close()
+        learner.close()
+
+
 def test_a_killed_learner_resumes_and_the_robot_resends_what_it_had_not_persisted(
     tmp_path: Path,
 ) -> None:
@@ -308,6 +388,7 @@ def test_a_killed_learner_resumes_and_the_robot_resends_what_it_had_not_persiste
         for seq in range(330, 500):
             robot.send(transition(seq))
         pump(None, robot, lambda: (tmp_path / "done").exists() and robot.unpersisted == 0)
+        assert robot.retransmitted >= 230 - persisted
         buffer = np.load(tmp_path / "buffer.npy")
         assert buffer.tolist() == list(range(500))  # nothing lost, nothing twice
         learner_json = (tmp_path / "learner.json").read_text()

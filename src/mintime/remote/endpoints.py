@@ -74,6 +74,9 @@ def _socket_options(sock: zmq.Socket, max_message_bytes: int) -> None:
     sock.setsockopt(zmq.MAXMSGSIZE, max_message_bytes)
     sock.setsockopt(zmq.RECONNECT_IVL, 100)
     sock.setsockopt(zmq.RECONNECT_IVL_MAX, 1000)
+    # ZeroMQ-level heartbeats find a dead TCP link (a pulled cable) and let it reconnect.
+    sock.setsockopt(zmq.HEARTBEAT_IVL, 1000)
+    sock.setsockopt(zmq.HEARTBEAT_TIMEOUT, 5000)
 
 
 def _count_rejection(counts: dict[bytes, int], peer: bytes, error: MessageError) -> None:
@@ -118,6 +121,8 @@ class LearnerEndpoint:
         self._rejections: dict[bytes, int] = {}
         self.duplicates = 0
         """Transitions that arrived again (after a resend) and were dropped."""
+        self.gaps = 0
+        """Batches dropped because an earlier transition was missing (the robot goes back)."""
         self._context = zmq.Context.instance()
         self._socket = self._context.socket(zmq.ROUTER)
         _socket_options(self._socket, max_message_bytes)
@@ -200,6 +205,7 @@ class LearnerEndpoint:
             raise MessageError(f"a transitions message stacks 1..{MAX_BATCH} rows in every array")
         first = message.seq
         if first > self._received:
+            self.gaps += 1
             return None  # a gap: something before it was lost; the robot will go back
         skip = self._received - first
         self.duplicates += min(skip, n)
@@ -289,6 +295,9 @@ class RobotEndpoint:
         self._pending: deque[dict[str, np.ndarray]] = deque()  # seqs _pending_base, ... unpersisted
         self._pending_base = int(first_seq)
         self._cursor = int(first_seq)  # next seq to transmit
+        self._high = int(first_seq)  # one past the highest seq ever transmitted
+        self.retransmitted = 0
+        """Transitions sent again (after a loss, a cut link or a learner restart)."""
         self._acked = int(first_seq)  # the learner's `received` in its last ack
         self._last_progress = time.monotonic()
         self._last_sent = -np.inf
@@ -431,7 +440,9 @@ class RobotEndpoint:
             arrays = {name: np.stack([r[name] for r in rows]) for name in rows[0]}
             if not self._send(TRANSITIONS, self._cursor, arrays):
                 return
+            self.retransmitted += max(0, min(self._high, self._cursor + len(rows)) - self._cursor)
             self._cursor += len(rows)
+            self._high = max(self._high, self._cursor)
 
     def _send(self, type_: str, seq: int, arrays) -> bool:
         version = -1 if self._policy is None else self._policy.version
