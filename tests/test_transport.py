@@ -473,6 +473,51 @@ def test_bad_peers_are_rejected_and_logged_while_the_good_peer_keeps_working(
     learner.close()
 
 
+def test_a_message_of_too_many_frames_is_dropped_whole() -> None:
+    with LearnerEndpoint.bind(LOOPBACK, TOKEN) as learner, \
+            RobotEndpoint.connect(learner.address, TOKEN) as robot:
+        peer = zmq.Context.instance().socket(zmq.DEALER)
+        peer.connect(learner.address)
+        peer.send_multipart([b""] * 100_000)
+        peer.send_multipart([bytes(f) for f in encode(KEY, "ping", 0)])  # then a good one
+        deadline = time.monotonic() + 5
+        while not peer.poll(0):
+            learner.poll(0.01)
+            assert time.monotonic() < deadline
+        assert decode(KEY, peer.recv_multipart()).type == "ack"
+        assert learner.rejected == 1
+        robot.send(transition(0))
+        pump(learner, robot, lambda: robot.transitions_acknowledged == 1, [])
+        peer.close()
+
+
+def test_sent_transitions_are_copies_and_keep_one_schema() -> None:
+    with LearnerEndpoint.bind(LOOPBACK, TOKEN) as learner, \
+            RobotEndpoint.connect(learner.address, TOKEN) as robot:
+        obs = np.zeros(3, np.float32)
+        for seq in range(3):
+            obs[:] = seq  # one buffer, reused every step
+            robot.send({"seq": np.int64(seq), "obs": obs})
+        received: list[int] = []
+        pump(learner, robot, lambda: robot.transitions_acknowledged == 3, received)
+        assert received == [0, 1, 2]  # (pump checks obs[:, 0] == seq)
+        with pytest.raises(ValueError, match="does not match"):
+            robot.send({"seq": np.int64(3), "obs": np.zeros(4, np.float32)})
+        with pytest.raises(ValueError, match="does not match"):
+            robot.send({"seq": np.int64(3)})
+        assert robot.transitions_sent == 3
+
+
+def test_a_published_policy_is_a_snapshot() -> None:
+    with LearnerEndpoint.bind(LOOPBACK, TOKEN) as learner, \
+            RobotEndpoint.connect(learner.address, TOKEN) as robot:
+        live = np.ones(4, np.float32)  # e.g. tensor.numpy(): memory the learner keeps training
+        learner.publish_policy(1, {"w": live})
+        live[:] = 7.0
+        pump(learner, robot, lambda: robot.latest_policy() is not None, [])
+        assert robot.latest_policy().arrays["w"].tolist() == [1.0] * 4
+
+
 def test_rejections_are_logged_sparsely(caplog: pytest.LogCaptureFixture) -> None:
     with LearnerEndpoint.bind(LOOPBACK, TOKEN) as learner:
         peer = zmq.Context.instance().socket(zmq.DEALER)

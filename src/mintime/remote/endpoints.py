@@ -79,6 +79,26 @@ def _socket_options(sock: zmq.Socket, max_message_bytes: int) -> None:
     sock.setsockopt(zmq.HEARTBEAT_TIMEOUT, 5000)
 
 
+def _recv_frames(sock: zmq.Socket, max_frames: int) -> list[bytes] | None:
+    """One multipart message, or None (after discarding it) if it has more than ``max_frames``.
+
+    Read frame by frame so that a peer sending millions of tiny frames cannot make us build a
+    list of millions of objects.
+    """
+    frames = [sock.recv()]
+    too_many = False
+    while sock.getsockopt(zmq.RCVMORE):
+        frame = sock.recv()  # the rest of a message must be read even when it is dropped
+        too_many = too_many or len(frames) >= max_frames
+        if not too_many:
+            frames.append(frame)
+    return None if too_many else frames
+
+
+#: Frames in the largest valid message: mac, header and the arrays (+1 routing frame).
+_MAX_FRAMES = 2 + wire.MAX_ARRAYS + 1
+
+
 def _count_rejection(counts: dict[bytes, int], peer: bytes, error: MessageError) -> None:
     """Log a rejected message: the 1st, 10th, 100th, ... per peer, so a flood cannot flood logs."""
     if len(counts) > 10_000:
@@ -117,6 +137,7 @@ class LearnerEndpoint:
         self._peers: dict[bytes, float] = {}  # peer identity -> last valid message (monotonic)
         self._peer_versions: dict[bytes, int] = {}  # policy version each peer reports holding
         self._policy: Policy | None = None
+        self._policy_frames: list = []  # the policy's message, encoded (and signed) once
         self._policy_sent: dict[bytes, float] = {}
         self._rejections: dict[bytes, int] = {}
         self.duplicates = 0
@@ -165,6 +186,10 @@ class LearnerEndpoint:
     def peers(self) -> list[bytes]:
         """Identities of peers heard from within ``peer_timeout``."""
         now = time.monotonic()
+        for peer in [p for p, t in self._peers.items() if now - t > 10 * self._peer_timeout]:
+            del self._peers[peer]  # (each reconnect is a new identity: forget old ones)
+            self._peer_versions.pop(peer, None)
+            self._policy_sent.pop(peer, None)
         return [p for p, t in self._peers.items() if now - t < self._peer_timeout]
 
     def poll(self, timeout: float = 0.0) -> list[TransitionBatch]:
@@ -181,9 +206,11 @@ class LearnerEndpoint:
                 if batches or time.monotonic() >= deadline:
                     return batches
                 continue
-            frames = self._socket.recv_multipart()
-            peer, body = frames[0], frames[1:]
+            frames = _recv_frames(self._socket, _MAX_FRAMES)
+            peer, body = (frames[0], frames[1:]) if frames else (b"", [])
             try:
+                if frames is None:
+                    raise MessageError(f"more than {_MAX_FRAMES} frames")
                 message = wire.decode(self._key, body, self._max, frozenset([TRANSITIONS, PING]))
                 if message.type == TRANSITIONS:
                     batch = self._accept(message)
@@ -225,7 +252,10 @@ class LearnerEndpoint:
 
     def publish_policy(self, version: int, arrays: Mapping[str, np.ndarray]) -> None:
         """Send policy weights to every live peer; also offered later to peers that lack them."""
-        self._policy = Policy(int(version), {k: np.asarray(v) for k, v in arrays.items()})
+        # A snapshot: the caller's arrays may share memory with a network that keeps training.
+        self._policy = Policy(int(version), {k: np.array(v, copy=True) for k, v in arrays.items()})
+        self._policy_frames = wire.encode(self._key, POLICY, self._policy.version,
+                                          self._policy.arrays)
         self._policy_sent.clear()
         for peer in self.peers():
             self._offer_policy(peer)
@@ -238,7 +268,8 @@ class LearnerEndpoint:
         if now - self._policy_sent.get(peer, -np.inf) < 0.5:
             return  # sent recently; the peer's next message will tell if it arrived
         self._policy_sent[peer] = now
-        self._send(peer, POLICY, policy.version, policy.arrays)
+        with contextlib.suppress(zmq.Again):
+            self._socket.send_multipart([peer, *self._policy_frames], zmq.NOBLOCK)
 
     def _ack_meta(self) -> dict[str, int | str]:
         return {"persisted": self._persisted, "incarnation": self._incarnation}
@@ -305,6 +336,7 @@ class RobotEndpoint:
         self._incarnation: str | None = None
         self._policy: Policy | None = None
         self._rejections: dict[bytes, int] = {}
+        self._schema: dict[str, tuple[np.dtype, tuple[int, ...]]] | None = None
         self._context = zmq.Context.instance()
         self._socket = self._open()
 
@@ -361,7 +393,13 @@ class RobotEndpoint:
             raise TransportError(
                 f"{len(self._pending)} transitions not yet persisted by the learner"
             )
-        self._pending.append({k: np.asarray(v) for k, v in transition.items()})
+        row = {k: np.array(v, copy=True) for k, v in transition.items()}  # callers reuse buffers
+        schema = {k: (a.dtype, a.shape) for k, a in row.items()}
+        if self._schema is None:
+            self._schema = schema
+        elif schema != self._schema:
+            raise ValueError(f"transition {schema} does not match the first one {self._schema}")
+        self._pending.append(row)
         seq = self._next_seq
         self._next_seq += 1
         self._transmit()
@@ -384,8 +422,10 @@ class RobotEndpoint:
         wait_ms = int(timeout * 1000)
         while self._socket.poll(wait_ms, zmq.POLLIN):
             wait_ms = 0
-            frames = self._socket.recv_multipart()
+            frames = _recv_frames(self._socket, _MAX_FRAMES)
             try:
+                if frames is None:
+                    raise MessageError(f"more than {_MAX_FRAMES} frames")
                 message = wire.decode(self._key, frames, self._max, frozenset([ACK, POLICY]))
             except MessageError as e:
                 _count_rejection(self._rejections, b"learner", e)
