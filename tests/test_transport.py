@@ -207,8 +207,14 @@ def test_streamed_transitions_arrive_once_in_order_and_are_dropped_when_persiste
         learner.ack_persisted(450)
         pump(learner, robot, lambda: robot.transitions_persisted == 450, received)
         assert robot.unpersisted == 150
+        robot.send(transition(600))
+        assert not robot.flush(0.05)  # nobody polls the learner
+        assert robot.flush(0.05, persisted=False) is False
+        learner.poll(0.2)
+        assert robot.flush(1.0)
+        assert not robot.flush(0.05, persisted=True)
         with pytest.raises(ValueError):
-            learner.ack_persisted(601)
+            learner.ack_persisted(602)
 
 
 def test_learner_drops_duplicates_and_gaps_and_keeps_an_overlap_s_new_tail() -> None:
@@ -548,6 +554,7 @@ def test_newest_policy_wins_and_outlives_the_learner() -> None:
     learner = LearnerEndpoint.bind(LOOPBACK, TOKEN)
     address = learner.address
     robot = RobotEndpoint.connect(address, TOKEN, learner_timeout=0.5)
+    assert not robot.learner_alive() and not robot.learner_lost()  # not yet heard, not yet lost
     weights = {v: {"layer.weight": np.full((4, 3), v, np.float32), "layer.bias": np.arange(v)}
                for v in range(1, 7)}
     for v in (1, 2, 3):  # published before the robot is heard from: only the newest counts
@@ -571,6 +578,7 @@ def test_newest_policy_wins_and_outlives_the_learner() -> None:
     learner.close()  # no learner: the robot keeps its policy and reports the loss
     assert robot.learner_alive()
     pump(None, robot, lambda: not robot.learner_alive(), timeout=3)
+    assert robot.learner_lost()
     assert robot.latest_policy().version == 5
 
     learner = LearnerEndpoint.bind(address, TOKEN)  # a new learner is picked up

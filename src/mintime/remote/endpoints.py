@@ -333,6 +333,7 @@ class RobotEndpoint:
         self._last_progress = time.monotonic()
         self._last_sent = -np.inf
         self._last_heard = -np.inf
+        self._started = time.monotonic()
         self._incarnation: str | None = None
         self._policy: Policy | None = None
         self._rejections: dict[bytes, int] = {}
@@ -412,6 +413,23 @@ class RobotEndpoint:
     def learner_alive(self) -> bool:
         """Whether a valid message came from the learner within ``learner_timeout`` seconds."""
         return time.monotonic() - self._last_heard < self._learner_timeout
+
+    def learner_lost(self) -> bool:
+        """No valid message from the learner for ``learner_timeout`` seconds, counted from the
+        last one or, before the first, from the connect (for ``--on-learner-loss stop``)."""
+        return time.monotonic() - max(self._last_heard, self._started) >= self._learner_timeout
+
+    def flush(self, timeout: float, persisted: bool = False) -> bool:
+        """Poll until the learner has received (or, with ``persisted``, checkpointed) every
+        transition sent, for at most ``timeout`` seconds; return whether it has."""
+        deadline = time.monotonic() + timeout
+        target = self.transitions_persisted if persisted else self.transitions_acknowledged
+        while target < self._next_seq:
+            if time.monotonic() >= deadline:
+                return False
+            self.poll(0.01)
+            target = self.transitions_persisted if persisted else self.transitions_acknowledged
+        return True
 
     def poll(self, timeout: float = 0.0) -> Policy | None:
         """Handle acks and policies, resend what is due; return a policy newer than before, if any.
