@@ -524,6 +524,23 @@ def test_a_published_policy_is_a_snapshot() -> None:
         assert robot.latest_policy().arrays["w"].tolist() == [1.0] * 4
 
 
+def test_a_flood_of_bad_messages_cannot_stall_the_learner_s_poll() -> None:
+    with LearnerEndpoint.bind(LOOPBACK, TOKEN) as learner:
+        peer = zmq.Context.instance().socket(zmq.DEALER)
+        peer.connect(learner.address)
+        for _ in range(5000):
+            peer.send_multipart([b"junk"])
+        deadline = time.monotonic() + 5
+        while learner.rejected == 0:
+            learner.poll(0.01)
+            assert time.monotonic() < deadline
+        t0 = time.monotonic()
+        learner.poll(0.0)
+        assert time.monotonic() - t0 < 1.0
+        assert learner.rejected < 5000  # it returned before draining the flood
+        peer.close()
+
+
 def test_rejections_are_logged_sparsely(caplog: pytest.LogCaptureFixture) -> None:
     with LearnerEndpoint.bind(LOOPBACK, TOKEN) as learner:
         peer = zmq.Context.instance().socket(zmq.DEALER)

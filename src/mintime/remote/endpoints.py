@@ -47,6 +47,8 @@ log = logging.getLogger("mintime.remote")
 
 #: At most this many transitions go in one message (resends are batched).
 MAX_BATCH = 256
+#: A poll handles at most this many messages before it returns.
+MAX_MESSAGES_PER_POLL = 1000
 
 
 @dataclass(frozen=True)
@@ -195,16 +197,17 @@ class LearnerEndpoint:
     def poll(self, timeout: float = 0.0) -> list[TransitionBatch]:
         """Handle incoming messages for up to ``timeout`` seconds; return the new transitions.
 
-        Returns as soon as something was received (after draining what is already queued).
+        Returns as soon as something was received (after draining what is already queued), and
+        after at most `MAX_MESSAGES_PER_POLL` messages, so a flood cannot stall the caller.
         """
         batches: list[TransitionBatch] = []
         deadline = time.monotonic() + timeout
-        while True:
+        for _ in range(MAX_MESSAGES_PER_POLL):
             remaining = max(0.0, deadline - time.monotonic())
             wait_ms = 0 if batches else int(remaining * 1000)
             if not self._socket.poll(wait_ms, zmq.POLLIN):
                 if batches or time.monotonic() >= deadline:
-                    return batches
+                    break
                 continue
             frames = _recv_frames(self._socket, _MAX_FRAMES)
             peer, body = (frames[0], frames[1:]) if frames else (b"", [])
@@ -224,6 +227,7 @@ class LearnerEndpoint:
             self._peer_versions[peer] = version if type(version) is int else -1
             self._send(peer, ACK, self._received, meta=self._ack_meta())
             self._offer_policy(peer)
+        return batches
 
     def _accept(self, message: wire.Message) -> TransitionBatch | None:
         arrays = message.arrays
@@ -438,7 +442,9 @@ class RobotEndpoint:
         """
         newer: Policy | None = None
         wait_ms = int(timeout * 1000)
-        while self._socket.poll(wait_ms, zmq.POLLIN):
+        for _ in range(MAX_MESSAGES_PER_POLL):
+            if not self._socket.poll(wait_ms, zmq.POLLIN):
+                break
             wait_ms = 0
             frames = _recv_frames(self._socket, _MAX_FRAMES)
             try:
