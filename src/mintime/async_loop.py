@@ -249,7 +249,8 @@ class SharedPolicy:
     def publish(self, params: list[torch.Tensor]) -> None:
         self.version += 1  # odd: being written
         with torch.no_grad():
-            torch.cat([p.detach().reshape(-1) for p in params], out=self.flat)
+            flat = torch.cat([p.detach().reshape(-1) for p in params])
+            self.flat.copy_(flat)  # (from the learner's device, if it is not the CPU)
         self.version += 1
 
     def read_into(self, params: list[torch.Tensor], seen: int) -> int:
