@@ -28,6 +28,7 @@ order as the plain Trainer.
 from __future__ import annotations
 
 import contextlib
+import gc
 import math
 import os
 import queue
@@ -128,6 +129,11 @@ class RealtimeTrainer(Trainer):
     def train(self, resume_state: dict[str, Any] | None = None, resuming: bool = False) -> int:
         if self.rate is not None:
             self.rate.restart()  # a resumed run's clock starts on its first cycle
+            # A full garbage collection walks every object (torch's and gymnasium's modules
+            # included: tens of ms). Objects alive now are frozen out of it, so a collection
+            # in the loop only walks what the loop allocated.
+            gc.collect()
+            gc.freeze()
         return super().train(resume_state, resuming)
 
     def summary(self) -> dict[str, Any]:
