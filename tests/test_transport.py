@@ -224,7 +224,7 @@ def test_learner_drops_duplicates_and_gaps_and_keeps_an_overlap_s_new_tail() -> 
 
         def batch(first: int, n: int) -> None:
             rows = np.arange(first, first + n)
-            peer.send_multipart(encode(KEY, "transitions", first, {"seq": rows}))
+            peer.send_multipart(encode(KEY, "transitions", first, {"seq": rows}, {"stream": "s"}))
 
         got: list[int] = []
         for first, n in [(0, 10), (0, 10), (5, 10), (30, 5), (15, 5)]:
@@ -423,6 +423,25 @@ def test_a_learner_restarted_without_its_checkpoint_is_reported() -> None:
     learner.close()
 
 
+def test_a_second_robot_is_rejected_and_cannot_mix_into_the_first_one_s_stream() -> None:
+    with LearnerEndpoint.bind(LOOPBACK, TOKEN) as learner, \
+            RobotEndpoint.connect(learner.address, TOKEN) as first, \
+            RobotEndpoint.connect(learner.address, TOKEN, learner_timeout=0.5) as second:
+        received: list[int] = []
+        for seq in range(20):
+            first.send(transition(seq))
+        pump(learner, first, lambda: first.transitions_acknowledged == 20, received)
+        assert learner.stream == first.stream
+        for seq in range(30):  # numbers that would otherwise overlap the first robot's
+            second.send(transition(seq))
+            first.send(transition(20 + seq))
+        pump(learner, first, lambda: first.transitions_acknowledged == 50, received)
+        pump(None, second, lambda: second.learner_lost(), timeout=3)
+        assert received == list(range(50))
+        assert second.transitions_acknowledged == 0 and second.latest_policy() is None
+        assert learner.rejected > 0
+
+
 # --- authentication and bad peers --------------------------------------------------------------
 
 
@@ -485,7 +504,8 @@ def test_a_message_of_too_many_frames_is_dropped_whole() -> None:
         peer = zmq.Context.instance().socket(zmq.DEALER)
         peer.connect(learner.address)
         peer.send_multipart([b""] * 100_000)
-        peer.send_multipart([bytes(f) for f in encode(KEY, "ping", 0)])  # then a good one
+        good = encode(KEY, "ping", 0, meta={"stream": robot.stream})
+        peer.send_multipart(good)  # then a good one
         deadline = time.monotonic() + 5
         while not peer.poll(0):
             learner.poll(0.01)

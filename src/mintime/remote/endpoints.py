@@ -119,6 +119,10 @@ class LearnerEndpoint:
 
     ``resume_from`` is the number of transitions already persisted by a previous run of this
     learner (its checkpoint's count): the robot then resends everything from there.
+
+    Transitions come from one robot's stream (a random id the robot picks): the learner locks
+    onto the first stream it hears, or onto ``stream`` (e.g. saved in its checkpoint), and
+    rejects other robots' messages, so two streams' sequence numbers can never mix.
     """
 
     def __init__(
@@ -127,10 +131,12 @@ class LearnerEndpoint:
         token: str,
         *,
         resume_from: int = 0,
+        stream: str | None = None,
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
         peer_timeout: float = 5.0,
     ) -> None:
         self._key = wire.token_key(token)
+        self._stream = stream
         self._max = max_message_bytes
         self._peer_timeout = peer_timeout
         self._incarnation = os.urandom(8).hex()
@@ -181,6 +187,11 @@ class LearnerEndpoint:
         return self._persisted
 
     @property
+    def stream(self) -> str | None:
+        """The robot stream this learner takes transitions from (None until one is heard)."""
+        return self._stream
+
+    @property
     def rejected(self) -> int:
         """Messages dropped as malformed, oversized or unauthenticated."""
         return sum(self._rejections.values())
@@ -215,6 +226,7 @@ class LearnerEndpoint:
                 if frames is None:
                     raise MessageError(f"more than {_MAX_FRAMES} frames")
                 message = wire.decode(self._key, body, self._max, frozenset([TRANSITIONS, PING]))
+                self._check_stream(message.meta.get("stream"))
                 if message.type == TRANSITIONS:
                     batch = self._accept(message)
                     if batch is not None:
@@ -228,6 +240,14 @@ class LearnerEndpoint:
             self._send(peer, ACK, self._received, meta=self._ack_meta())
             self._offer_policy(peer)
         return batches
+
+    def _check_stream(self, stream: object) -> None:
+        if not isinstance(stream, str) or not stream:
+            raise MessageError("message names no stream")
+        if self._stream is None:
+            self._stream = stream
+        elif stream != self._stream:
+            raise MessageError(f"from robot stream {stream}, but this learner has {self._stream}")
 
     def _accept(self, message: wire.Message) -> TransitionBatch | None:
         arrays = message.arrays
@@ -301,8 +321,9 @@ class RobotEndpoint:
     while no learner is reachable; ``learner_alive`` turns False after ``learner_timeout``
     seconds without a valid message, so the caller can stop (``--on-learner-loss stop``).
 
-    ``first_seq`` continues the numbering of an earlier run of this robot side; the learner
-    must then hold exactly ``first_seq`` transitions of that stream.
+    ``stream`` names this robot's stream of transitions (a random id by default). With
+    ``stream`` and ``first_seq`` a robot side continues an earlier run's stream; the learner
+    must then hold exactly ``first_seq`` of its transitions.
     """
 
     def __init__(
@@ -311,6 +332,7 @@ class RobotEndpoint:
         token: str,
         *,
         first_seq: int = 0,
+        stream: str | None = None,
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
         learner_timeout: float = 5.0,
         heartbeat: float = 0.25,
@@ -319,6 +341,8 @@ class RobotEndpoint:
         max_unpersisted: int | None = None,
     ) -> None:
         self._key = wire.token_key(token)
+        self.stream = stream or os.urandom(8).hex()
+        """The id of this robot's stream of transitions."""
         self._address = address
         self._max = max_message_bytes
         self._learner_timeout = learner_timeout
@@ -510,7 +534,8 @@ class RobotEndpoint:
 
     def _send(self, type_: str, seq: int, arrays) -> bool:
         version = -1 if self._policy is None else self._policy.version
-        frames = wire.encode(self._key, type_, seq, arrays, {"policy_version": version})
+        meta = {"policy_version": version, "stream": self.stream}
+        frames = wire.encode(self._key, type_, seq, arrays, meta)
         try:
             self._socket.send_multipart(frames, zmq.NOBLOCK)
         except zmq.Again:
