@@ -28,6 +28,7 @@ order as the plain Trainer.
 from __future__ import annotations
 
 import contextlib
+import copy
 import gc
 import math
 import os
@@ -264,13 +265,16 @@ class SharedPolicy:
         version = int(self.version)
         if version == seen or version % 2:
             return seen
+        staged = self.flat.clone()  # a torn read must never reach the acting parameters
+        if int(self.version) != version:
+            return seen
         with torch.no_grad():
             offset = 0
             for p in params:
                 n = p.numel()
-                p.copy_(self.flat[offset:offset + n].view_as(p))
+                p.copy_(staged[offset:offset + n].view_as(p))
                 offset += n
-        return version if int(self.version) == version else seen
+        return version
 
 
 def _policy_params(agent: Any) -> list[torch.Tensor]:
@@ -329,7 +333,9 @@ def learner_main(config_dict: dict[str, Any], init: dict[str, Any] | None, trans
                 received += 1
                 stats[_RECEIVED] = received
             elif kind == "state":
-                replies.put({"agent": agent.state_dict(), "buffer": buffer.state_dict(),
+                # put() pickles later, in a feeder thread, while updates go on: copy now.
+                replies.put({"agent": copy.deepcopy(agent.state_dict()),
+                             "buffer": buffer.state_dict(copy=True),
                              "updates": updates, "received": received})
             elif kind == "stop":
                 replies.put({"updates": updates, "received": received})
@@ -418,7 +424,9 @@ class AsyncTrainer(RealtimeTrainer):
                terminated: bool, env_steps_before: int) -> None:
         del env_steps_before
         # put() hands the message to a feeder thread: the control loop never blocks here.
-        self._transitions.put(("t", obs, action, reward, next_obs, bool(terminated)))
+        # (pickled later by the feeder thread: copies, in case the env reuses its arrays)
+        self._transitions.put(("t", np.array(obs), np.array(action), float(reward),
+                               np.array(next_obs), bool(terminated)))
 
     def _between_cycles(self) -> None:
         self._version = self._policy.read_into(self._params, self._version)
