@@ -534,6 +534,21 @@ def test_sent_transitions_are_copies_and_keep_one_schema() -> None:
         assert robot.transitions_sent == 3
 
 
+def test_batches_of_large_transitions_fit_the_message_limit() -> None:
+    limit = 1024 * 1024
+    with LearnerEndpoint.bind(LOOPBACK, TOKEN, max_message_bytes=limit) as learner, \
+            RobotEndpoint.connect(learner.address, TOKEN, max_message_bytes=limit) as robot:
+        received: list[int] = []
+        image = np.zeros((9, 84, 84), np.uint8)  # 63.5 KB: 256 of them would be 16 MB
+        for seq in range(100):  # queued before the link is up, so they go out in batches
+            robot.send({"seq": np.int64(seq), "obs": np.full(3, seq, np.float32), "img": image})
+        pump(learner, robot, lambda: robot.transitions_acknowledged == 100, received)
+        assert received == list(range(100)) and learner.rejected == 0
+        with RobotEndpoint.connect(learner.address, TOKEN, max_message_bytes=limit) as other, \
+                pytest.raises(ValueError, match="cannot fit"):
+            other.send({"img": np.zeros(limit, np.uint8)})
+
+
 def test_a_published_policy_is_a_snapshot() -> None:
     with LearnerEndpoint.bind(LOOPBACK, TOKEN) as learner, \
             RobotEndpoint.connect(learner.address, TOKEN) as robot:

@@ -366,6 +366,7 @@ class RobotEndpoint:
         self._policy: Policy | None = None
         self._rejections: dict[bytes, int] = {}
         self._schema: dict[str, tuple[np.dtype, tuple[int, ...]]] | None = None
+        self._batch_rows = MAX_BATCH  # rows per message, so that one fits in max_message_bytes
         self._context = zmq.Context.instance()
         self._socket = self._open()
 
@@ -425,6 +426,12 @@ class RobotEndpoint:
         row = {k: np.array(v, copy=True) for k, v in transition.items()}  # callers reuse buffers
         schema = {k: (a.dtype, a.shape) for k, a in row.items()}
         if self._schema is None:
+            row_bytes = sum(a.nbytes for a in row.values())
+            room = self._max - wire.MAX_HEADER_BYTES - 1024  # the header, MAC, framing
+            if row_bytes > room:
+                raise ValueError(f"a transition of {row_bytes} bytes cannot fit in a message of "
+                                 f"at most {self._max} bytes (max_message_bytes)")
+            self._batch_rows = max(1, min(MAX_BATCH, room // max(row_bytes, 1)))
             self._schema = schema
         elif schema != self._schema:
             raise ValueError(f"transition {schema} does not match the first one {self._schema}")
@@ -523,7 +530,7 @@ class RobotEndpoint:
         """Send pending transitions from the cursor, in batches, within the window."""
         while self._cursor < self._next_seq and self._cursor - self._acked < self._window:
             start = self._cursor - self._pending_base
-            stop = min(start + MAX_BATCH, len(self._pending))
+            stop = min(start + self._batch_rows, len(self._pending))
             rows = [self._pending[i] for i in range(start, stop)]
             arrays = {name: np.stack([r[name] for r in rows]) for name in rows[0]}
             if not self._send(TRANSITIONS, self._cursor, arrays):
