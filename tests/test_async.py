@@ -152,3 +152,30 @@ def test_sigterm_checkpoints_the_learner_and_the_run_resumes(tmp_path):
     summary = json.loads((run / "summary.json").read_text())
     assert summary["step"] >= step + 300
     assert summary["transitions_received"] == summary["env_steps"]
+
+
+def test_async_sac_learns_minimum_time_dot_reacher(tmp_path):
+    """Async SAC at 250 Hz (dt 4 ms) improves clearly over the initial policy: the same
+    budget and threshold as the synchronous learning test (about 35 s)."""
+    import mintime
+
+    run = tmp_path / "learn"
+    assert main(["train", "--env", "dot-reacher-easy", "--time-limit", "50", "--hidden",
+                 "64,64", "--steps", "12000", "--threads", "1", "--learner-threads", "1",
+                 "--quiet", "--seed", "0", "--mode", "async", "--realtime", "--dt", "0.004",
+                 "--run-dir", str(run)]) == 0
+    env = mintime.make("dot-reacher-easy", time_limit=50, reset_penalty=20, seed=1)
+    env.reset()
+    rng = np.random.default_rng(1)
+    initial, step = [], 0
+    while step < 12000:
+        _, _, terminated, truncated, info = env.step(np.tanh(rng.standard_normal(2)))
+        step += 1 + 20 * info["timeout"]
+        if terminated:
+            initial.append(info["task_episode"]["return"])
+        if terminated or truncated:
+            env.reset()
+    learned = [float(r["return"]) for r in read_rows(run / "episodes.csv")][-20:]
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["updates"] > 1000
+    assert np.mean(learned) > 0.25 * np.mean(initial), (np.mean(learned), np.mean(initial))
