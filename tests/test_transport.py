@@ -442,6 +442,39 @@ def test_a_second_robot_is_rejected_and_cannot_mix_into_the_first_one_s_stream()
         assert learner.rejected > 0
 
 
+def test_a_robot_side_resumed_from_its_checkpoint_continues_its_stream() -> None:
+    address = f"tcp://127.0.0.1:{free_port()}"
+    learner = LearnerEndpoint.bind(address, TOKEN)
+    robot = RobotEndpoint.connect(address, TOKEN)
+    assert robot.unpersisted_transitions() is None
+    received: list[int] = []
+    for seq in range(100):
+        robot.send(transition(seq))
+    pump(learner, robot, lambda: robot.transitions_acknowledged == 100, received)
+    learner.ack_persisted(64)
+    pump(learner, robot, lambda: robot.transitions_persisted == 64, received)
+    saved = (robot.stream, robot.transitions_sent, robot.unpersisted_transitions())
+    assert saved[2].first_seq == 64 and len(saved[2]) == 36
+
+    # Both sides crash; the learner resumes from its 64, the robot from its checkpoint.
+    robot.close()
+    learner.close()
+    stream, sent, unpersisted = saved
+    learner = LearnerEndpoint.bind(address, TOKEN, resume_from=64, stream=stream)
+    with pytest.raises(ValueError, match="do not end just before"):
+        RobotEndpoint.connect(address, TOKEN, stream=stream, first_seq=99, unpersisted=unpersisted)
+    robot = RobotEndpoint.connect(address, TOKEN, stream=stream, first_seq=sent,
+                                  unpersisted=unpersisted)
+    for seq in range(100, 150):
+        assert robot.send(transition(seq)) == seq
+    received = []
+    pump(learner, robot, lambda: robot.transitions_acknowledged == 150, received)
+    assert received == list(range(64, 150))
+    assert learner.transitions_received == robot.transitions_sent == 150
+    robot.close()
+    learner.close()
+
+
 # --- authentication and bad peers --------------------------------------------------------------
 
 

@@ -321,9 +321,10 @@ class RobotEndpoint:
     while no learner is reachable; ``learner_alive`` turns False after ``learner_timeout``
     seconds without a valid message, so the caller can stop (``--on-learner-loss stop``).
 
-    ``stream`` names this robot's stream of transitions (a random id by default). With
-    ``stream`` and ``first_seq`` a robot side continues an earlier run's stream; the learner
-    must then hold exactly ``first_seq`` of its transitions.
+    ``stream`` names this robot's stream of transitions (a random id by default). A robot
+    side resumed from its own checkpoint continues its earlier run's stream: pass the saved
+    ``stream``, ``first_seq`` (the saved `transitions_sent`) and ``unpersisted`` (the saved
+    `unpersisted_transitions()`), and those are resent as needed.
     """
 
     def __init__(
@@ -333,6 +334,7 @@ class RobotEndpoint:
         *,
         first_seq: int = 0,
         stream: str | None = None,
+        unpersisted: TransitionBatch | None = None,
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
         learner_timeout: float = 5.0,
         heartbeat: float = 0.25,
@@ -352,12 +354,16 @@ class RobotEndpoint:
         self._max_unpersisted = max_unpersisted
         self._next_seq = int(first_seq)  # the number the next transition gets
         self._pending: deque[dict[str, np.ndarray]] = deque()  # seqs _pending_base, ... unpersisted
-        self._pending_base = int(first_seq)
-        self._cursor = int(first_seq)  # next seq to transmit
-        self._high = int(first_seq)  # one past the highest seq ever transmitted
+        base = int(first_seq) if unpersisted is None else unpersisted.first_seq
+        if unpersisted is not None and base + len(unpersisted) != first_seq:
+            raise ValueError(f"unpersisted transitions {base}..{base + len(unpersisted) - 1} "
+                             f"do not end just before first_seq {first_seq}")
+        self._pending_base = base  # the learner holds at least this many
+        self._cursor = base  # next seq to transmit
+        self._high = base  # one past the highest seq transmitted by this process
         self.retransmitted = 0
         """Transitions sent again (after a loss, a cut link or a learner restart)."""
-        self._acked = int(first_seq)  # the learner's `received` in its last ack
+        self._acked = base  # the learner's `received` in its last ack
         self._last_progress = time.monotonic()
         self._last_sent = -np.inf
         self._last_heard = -np.inf
@@ -367,6 +373,9 @@ class RobotEndpoint:
         self._rejections: dict[bytes, int] = {}
         self._schema: dict[str, tuple[np.dtype, tuple[int, ...]]] | None = None
         self._batch_rows = MAX_BATCH  # rows per message, so that one fits in max_message_bytes
+        if unpersisted is not None:
+            for i in range(len(unpersisted)):
+                self._store({name: a[i] for name, a in unpersisted.arrays.items()})
         self._context = zmq.Context.instance()
         self._socket = self._open()
 
@@ -423,6 +432,13 @@ class RobotEndpoint:
             raise TransportError(
                 f"{len(self._pending)} transitions not yet persisted by the learner"
             )
+        self._store(transition)
+        seq = self._next_seq
+        self._next_seq += 1
+        self._transmit()
+        return seq
+
+    def _store(self, transition: Mapping[str, np.ndarray]) -> None:
         row = {k: np.array(v, copy=True) for k, v in transition.items()}  # callers reuse buffers
         schema = {k: (a.dtype, a.shape) for k, a in row.items()}
         if self._schema is None:
@@ -436,10 +452,15 @@ class RobotEndpoint:
         elif schema != self._schema:
             raise ValueError(f"transition {schema} does not match the first one {self._schema}")
         self._pending.append(row)
-        seq = self._next_seq
-        self._next_seq += 1
-        self._transmit()
-        return seq
+
+    def unpersisted_transitions(self) -> TransitionBatch | None:
+        """Every transition the learner has not yet persisted, stacked (None if there is none):
+        what the robot side's own checkpoint saves so that a crash here loses nothing."""
+        if not self._pending:
+            return None
+        names = self._pending[0]
+        arrays = {name: np.stack([row[name] for row in self._pending]) for name in names}
+        return TransitionBatch(first_seq=self._pending_base, arrays=arrays)
 
     def latest_policy(self) -> Policy | None:
         """The newest policy received so far (None before the first)."""
@@ -507,8 +528,9 @@ class RobotEndpoint:
             return
         if received > self._next_seq:
             raise TransportError(
-                f"the learner holds {received} transitions but only {self._next_seq} were sent: "
-                "it belongs to another robot run"
+                f"the learner holds {received} transitions of this stream but only "
+                f"{self._next_seq} were sent from here: this robot side was resumed from a "
+                "checkpoint older than the learner's data"
             )
         if received < self._pending_base:
             raise TransportError(
