@@ -842,11 +842,7 @@ def format_table(result: HitsResult) -> str:
 
 def _check_writable(out: Path) -> None:
     """Refuse an --out that cannot be written before spending any time counting."""
-    probe = out
-    while not probe.exists():
-        probe = probe.parent
-    if not probe.is_dir():
-        raise UserError(f"cannot write to --out {out}: {probe} is not a directory")
-    if not os.access(probe, os.W_OK | os.X_OK):
-        raise UserError(f"cannot write to --out {out}: {probe} is not writable")
+    from mintime.rundir import check_writable
+
+    check_writable(out, out)
 

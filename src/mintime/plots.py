@@ -618,13 +618,9 @@ def _check_out(out: str | Path) -> Path:
     for path in (out, out.with_suffix(".csv")):
         if path.is_dir():
             raise UserError(f"cannot write to --out {out}: {path} is a directory")
-    probe = out.parent
-    while not probe.exists():
-        probe = probe.parent
-    if not probe.is_dir():
-        raise UserError(f"cannot write to --out {out}: {probe} is not a directory")
-    if not os.access(probe, os.W_OK | os.X_OK):
-        raise UserError(f"cannot write to --out {out}: {probe} is not writable")
+    from mintime.rundir import check_writable
+
+    check_writable(out, out.parent)
     return out
 
 

@@ -98,6 +98,18 @@ def read_csv(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
+def check_writable(out: Path, folder: Path) -> None:
+    """Refuse a flag's output `out` (to be written in `folder`, made if missing) that cannot be
+    written: the nearest existing ancestor of `folder` must be a writable directory."""
+    probe = folder
+    while not probe.exists():
+        probe = probe.parent
+    if not probe.is_dir():
+        raise UserError(f"cannot write to --out {out}: {probe} is not a directory")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise UserError(f"cannot write to --out {out}: {probe} is not writable")
+
+
 def write_csv(path: Path, columns: Sequence[str], rows: Sequence[dict[str, Any]]) -> None:
     """The whole CSV file at once, atomically."""
     buffer = io.StringIO()
