@@ -356,8 +356,9 @@ class OpenCVCamera:
                     return frame
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
-                    waited = "a frame" if after is None else "a frame captured after the command"
-                    raise CameraTimeout(f"camera {self.name}: no {waited} within {timeout} s")
+                    waited = "" if after is None else f" captured after {after:.3f}"
+                    raise CameraTimeout(f"camera {self.name}: no frame{waited} within "
+                                        f"{timeout} s")
                 self._cond.wait(remaining)
 
     def close(self) -> None:
