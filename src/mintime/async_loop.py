@@ -65,6 +65,14 @@ def trainer_class(config: TrainConfig) -> type[Trainer]:
     mode is asked for."""
     if config.mode == "async":
         return AsyncTrainer
+    if config.mode == "remote-local":
+        from mintime.remote.robot import RemoteLocalTrainer
+
+        return RemoteLocalTrainer
+    if config.mode == "remote":
+        from mintime.remote.env_server import RemoteTrainer
+
+        return RemoteTrainer
     if config.mode == "eval":
         return EvalRunner
     if config.realtime or config.action_repeat != 1:
@@ -74,10 +82,6 @@ def trainer_class(config: TrainConfig) -> type[Trainer]:
 
 def check_mode(config: TrainConfig, env: Any) -> None:
     """Refuse, before anything is written, what the chosen mode cannot do with this task."""
-    import gymnasium as gym
-
-    if config.mode == "async" and isinstance(env.observation_space, gym.spaces.Dict):
-        raise UserError("--mode async supports state (vector) observations only for now")
     if config.mode == "eval":
         policy = _load_policy(config.policy)
         obs_dim = int(np.prod(env.observation_space.shape or (0,)))
@@ -105,8 +109,9 @@ class RealtimeTrainer(Trainer):
     as always; the update schedule counts the `--update-every` multiples `env_steps` crossed.
     """
 
-    def __init__(self, config: TrainConfig, run: Any, quiet: bool = False) -> None:
-        super().__init__(config, run, quiet)
+    def __init__(self, config: TrainConfig, run: Any, quiet: bool = False,
+                 token: str | None = None) -> None:
+        super().__init__(config, run, quiet, token)
         self.rate = Rate(config.dt) if config.realtime else None
         self.timing = TimingStats(config.dt if config.realtime else None)
         self._cycles = 0
@@ -219,8 +224,11 @@ class EvalRunner(RealtimeTrainer):
     (an interrupted evaluation starts again from step 0 on `--resume`).
     """
 
-    def __init__(self, config: TrainConfig, run: Any, quiet: bool = False) -> None:
-        super().__init__(config, run, quiet)
+    keeps_buffer = False
+
+    def __init__(self, config: TrainConfig, run: Any, quiet: bool = False,
+                 token: str | None = None) -> None:
+        super().__init__(config, run, quiet, token)
         self.agent = _load_policy(config.policy)
 
     def _act(self, obs: Any) -> np.ndarray:
@@ -278,18 +286,22 @@ class SharedPolicy:
 
 
 def _policy_params(agent: Any) -> list[torch.Tensor]:
-    return [p.data for p in agent.actor.parameters()]
+    """What acting reads: the actor's parameters (and a pixel agent's encoder's)."""
+    from mintime.remote.payloads import acting_modules
+
+    return [p.data for m in acting_modules(agent).values() for p in m.parameters()]
 
 
 def learner_threads(config: TrainConfig) -> int:
     return config.learner_threads or max(1, (os.cpu_count() or 2) - 1)
 
 
-def learner_main(config_dict: dict[str, Any], init: dict[str, Any] | None, transitions: Any,
-                 replies: Any, policy: SharedPolicy, stats: torch.Tensor, parent: int) -> None:
+def learner_main(config_dict: dict[str, Any], spaces: dict[str, Any], init: dict[str, Any] | None,
+                 transitions: Any, replies: Any, policy: SharedPolicy, stats: torch.Tensor,
+                 parent: int) -> None:
     """The learner process: replay buffer and SAC updates, at most `max_updates_per_step`
     updates per transition received, publishing the actor's weights after each update."""
-    import mintime
+    from types import SimpleNamespace
 
     # The terminal's Ctrl-C reaches the whole process group: the actor decides when to stop.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -301,9 +313,8 @@ def learner_main(config_dict: dict[str, Any], init: dict[str, Any] | None, trans
     torch.set_flush_denormal(True)
     torch.set_num_threads(learner_threads(config))
     device = resolve_device(config.device)
-    env = mintime.make(config.env, formulation=config.formulation, **config.env_options())
-    agent, buffer = make_learner(config, env, seeds(config.seed), device)
-    env.close()
+    # The task's spaces, not the task: on a robot (or a remote env) there is only one.
+    agent, buffer = make_learner(config, SimpleNamespace(**spaces), seeds(config.seed), device)
     updates = received = 0
     if init is not None:
         agent.load_state_dict(init["agent"])
@@ -366,8 +377,11 @@ def learner_main(config_dict: dict[str, Any], init: dict[str, Any] | None, trans
 class AsyncTrainer(RealtimeTrainer):
     """`--mode async`: this process acts; a learner process (spawned) learns."""
 
-    def __init__(self, config: TrainConfig, run: Any, quiet: bool = False) -> None:
-        super().__init__(config, run, quiet)
+    keeps_buffer = False  # the learner process holds the replay buffer
+
+    def __init__(self, config: TrainConfig, run: Any, quiet: bool = False,
+                 token: str | None = None) -> None:
+        super().__init__(config, run, quiet, token)
         self._params = _policy_params(self.agent)
         self._policy = SharedPolicy(self._params)
         self._stats = torch.zeros(_STATS_SIZE, dtype=torch.float64).share_memory_()
@@ -386,8 +400,10 @@ class AsyncTrainer(RealtimeTrainer):
                     **resume_state["learner"]}
         self._learner = context.Process(
             target=learner_main, name="mintime-learner", daemon=True,
-            args=(self.config.to_dict(), init, self._transitions, self._replies, self._policy,
-                  self._stats, os.getpid()))
+            args=(self.config.to_dict(), {"observation_space": self.env.observation_space,
+                                          "action_space": self.env.action_space},
+                  init, self._transitions, self._replies, self._policy, self._stats,
+                  os.getpid()))
         self._learner.start()
         self._wait_ready()  # start-up (imports, a resumed buffer) is not a control cycle
         self._learner_start = (time.perf_counter(), float(self._stats[_BUSY]))
@@ -425,8 +441,8 @@ class AsyncTrainer(RealtimeTrainer):
         del env_steps_before
         # put() hands the message to a feeder thread: the control loop never blocks here.
         # (pickled later by the feeder thread: copies, in case the env reuses its arrays)
-        self._transitions.put(("t", np.array(obs), np.array(action), float(reward),
-                               np.array(next_obs), bool(terminated)))
+        self._transitions.put(("t", _copy(obs), np.array(action), float(reward),
+                               _copy(next_obs), bool(terminated)))
 
     def _between_cycles(self) -> None:
         self._version = self._policy.read_into(self._params, self._version)
@@ -495,6 +511,12 @@ class AsyncTrainer(RealtimeTrainer):
         super()._restore(state)
         self._first_updates = state["learner"]["updates"]
         self.agent._act_gen.set_state(state["actor_act_gen"])
+
+
+def _copy(obs: Any) -> Any:
+    if isinstance(obs, dict):
+        return {k: np.array(v) for k, v in obs.items()}
+    return np.array(obs)
 
 
 class _suppress_empty:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -51,14 +52,20 @@ def _train_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", metavar="RUN_DIR",
                         help="continue this run from its newest valid checkpoint")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--token", metavar="SECRET",
+                        help="--mode remote-local / remote: the shared token (default: the "
+                             "MINTIME_TOKEN environment variable; never written to the run)")
     add_config_flags(parser)
 
 
 def _train_command(args: argparse.Namespace) -> int:
     from mintime.config import TrainConfig, flag_values, load_config
     from mintime.loop import TrainingDiverged, check_task, resume, train
+    from mintime.remote.wire import TransportError
+    from mintime.rundir import RunDir
 
     flags = flag_values(args)
+    token = args.token or os.environ.get("MINTIME_TOKEN") or None
     try:
         if args.resume:
             refused = ["--" + name.replace("_", "-") for name in sorted(set(flags) - {"steps"})]
@@ -70,20 +77,33 @@ def _train_command(args: argparse.Namespace) -> int:
             # The new budget is checked as any config value is.
             steps = (TrainConfig.from_dict({"steps": flags["steps"]}, "--steps").steps
                      if "steps" in flags else None)
-            status = resume(args.resume, steps=steps, quiet=args.quiet)
+            if RunDir.open(args.resume).config().mode in ("remote-local", "remote"):
+                _check_token(token)
+            status = resume(args.resume, steps=steps, quiet=args.quiet, token=token)
             run_dir = Path(args.resume)
         else:
             base = load_config(args.config).to_dict() if args.config else {}
             config = TrainConfig.from_dict({**base, **flags}, source="flags")
+            if config.mode in ("remote-local", "remote"):
+                _check_token(token)
             check_task(config)  # before the run directory is created
             run_dir = Path(args.run_dir or _default_run_dir(config))
-            status = train(config, run_dir, quiet=args.quiet)
+            status = train(config, run_dir, quiet=args.quiet, token=token)
     except TrainingDiverged as error:
         print(f"mintime train: {error}", file=sys.stderr)
         return 1
+    except TransportError as error:  # e.g. a learner restarted without --resume
+        print(f"mintime train: error: {error}", file=sys.stderr)
+        return 2
     if status == 0 and (run_dir / "summary.json").is_file():
         _print_summary(run_dir)
     return status
+
+
+def _check_token(token: str | None) -> None:
+    if not token:
+        raise UserError("the remote modes need --token SECRET (or the MINTIME_TOKEN "
+                        "environment variable)")
 
 
 def _default_run_dir(config) -> str:
@@ -115,6 +135,10 @@ def _print_summary(run_dir: Path) -> None:
               f"{show(ms['latency_p99'])} ms")
     if summary.get("learner_updates_per_second") is not None:
         print(f"  {'learner updates/s':<18} {show(summary['learner_updates_per_second'])}")
+    if "transitions_sent" in summary:
+        print(f"  {'transitions sent':<18} {show(summary['transitions_sent'])} (persisted by "
+              f"the learner: {show(summary['transitions_persisted'])}; resent: "
+              f"{show(summary['retransmitted'])})")
     print(f"results: {run_dir}/ (summary.json, episodes.csv, metrics.csv, "
           f"learning_curve.png, snapshots/, checkpoints/, tb/)")
 
@@ -129,6 +153,7 @@ def _no_arguments(parser: argparse.ArgumentParser) -> None:
 def _commands() -> list[Command]:
     """(name and help, argument builder, handler) of each sub-command."""
     from mintime import evaluate, hits, plots, reproduce, sweep
+    from mintime.remote import env_server, learner
 
     commands: list[Command] = [
         ("envs: list environments, formulations and options", _no_arguments, _envs_command),
@@ -145,6 +170,10 @@ def _commands() -> list[Command]:
          "on Ray; rerun to resume", sweep.add_arguments, sweep.command),
         ("reproduce: the paper's simulation studies, one command each: formulations "
          "(Sec. 4), timeouts and hits (Sec. 5)", reproduce.add_arguments, reproduce.command),
+        ("learner: the workstation's learner for `train --mode remote-local` (ReLoD's "
+         "remote-local)", learner.add_arguments, learner.command),
+        ("env-server: serve a task's env to `train --mode remote` (ReLoD's remote only)",
+         env_server.add_arguments, env_server.command),
     ]
     return commands
 

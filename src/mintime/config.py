@@ -26,6 +26,9 @@ from mintime.errors import UserError
 RECORD_FIELDS = ("auto_time_limit",)
 
 # Config fields that only apply to some formulations; the others ignore them.
+#: The training loops of `--mode` (issue 7; ReLoD's local, remote-local and remote only).
+MODES = ("sync", "async", "remote-local", "remote", "eval")
+
 FORMULATION_FIELDS = {
     "min-time": ("time_limit", "reset_penalty"),
     "guiding": ("episode_length",),
@@ -79,9 +82,15 @@ class TrainConfig(SACConfig):
     #: torch intra-op threads; None keeps torch's default (the machine's cores).
     threads: int | None = None
     # Real-time learning (issue 7, docs/realtime.md).
-    #: sync (learner between steps), async (learner in its own process), eval (act with
-    #: --policy, no learning). remote-local and remote: not yet available.
+    #: sync (learner between steps), async (learner in its own process), remote-local (act
+    #: here, `mintime learner` elsewhere learns), remote (`mintime env-server` elsewhere runs
+    #: the env; actor and learner here), eval (act with --policy, no learning).
     mode: str = "sync"
+    #: remote-local: the learner's address; remote: the env server's (tcp://HOST:PORT).
+    remote: str | None = None
+    #: remote-local: while no learner is reachable, keep acting with the last policy
+    #: (continue) or checkpoint and stop after 5 s (stop).
+    on_learner_loss: str = "continue"
     #: Run each control cycle at a fixed period dt (seconds), with over-runs counted.
     realtime: bool = False
     dt: float = 0.04
@@ -122,10 +131,17 @@ class TrainConfig(SACConfig):
             raise UserError(f"device must be cpu, cuda or auto, got {self.device!r}")
         if self.threads is not None and self.threads <= 0:
             raise UserError(f"threads must be positive, got {self.threads}")
-        if self.mode in ("remote-local", "remote"):
-            raise UserError(f"mode {self.mode} is not available yet; use sync, async or eval")
-        if self.mode not in ("sync", "async", "eval"):
-            raise UserError(f"unknown mode {self.mode!r}; use sync, async or eval")
+        if self.mode not in MODES:
+            raise UserError(f"unknown mode {self.mode!r}; use {', '.join(MODES)}")
+        if self.mode in ("remote-local", "remote") and not self.remote:
+            what = "the learner's" if self.mode == "remote-local" else "the env server's"
+            raise UserError(f"--mode {self.mode} needs --remote tcp://HOST:PORT ({what} address)")
+        if self.remote is not None and not str(self.remote).startswith(("tcp://", "ipc://")):
+            raise UserError(f"--remote must be a tcp://HOST:PORT (or ipc://PATH) address, got "
+                            f"{self.remote!r}")
+        if self.on_learner_loss not in ("continue", "stop"):
+            raise UserError(f"on_learner_loss must be continue or stop, got "
+                            f"{self.on_learner_loss!r}")
         if self.mode == "eval" and not self.policy:
             raise UserError("--mode eval needs --policy PATH (a snapshots/step_N.pt file)")
         if not self.dt > 0:
@@ -318,7 +334,7 @@ def flag_values(args: argparse.Namespace) -> dict[str, Any]:
         for name in ("actor_lr", "critic_lr", "alpha_lr"):
             out.setdefault(name, lr)
     # A flag's value is text: a string field takes it as written.
-    for name in ("env", "formulation", "device", "mode", "policy"):
+    for name in ("env", "formulation", "device", "mode", "policy", "remote", "on_learner_loss"):
         if name in given:
             out[name] = given[name]
     return out

@@ -107,10 +107,16 @@ def seeds(seed: int) -> dict[str, int]:
 
 
 class Trainer:
-    def __init__(self, config: TrainConfig, run: RunDir, quiet: bool = False) -> None:
+    #: Whether this process's buffer is the one learned from (async and remote learners
+    #: keep their own: here it is a placeholder of one transition).
+    keeps_buffer = True
+
+    def __init__(self, config: TrainConfig, run: RunDir, quiet: bool = False,
+                 token: str | None = None) -> None:
         self.config = config
         self.run = run
         self.quiet = quiet
+        self.token = token  # the remote modes' shared secret (never written to the run)
         # Subnormal floats (Adam moments of dead ReLU units) slow CPU matmuls up to 1.7x after
         # a few hundred updates; flush them. Set before any parallel op so the worker threads
         # inherit it.
@@ -119,9 +125,10 @@ class Trainer:
             torch.set_num_threads(config.threads)
         self.device = resolve_device(config.device)
         seed = seeds(config.seed)
-        self.env = mintime.make(config.env, formulation=config.formulation, seed=seed["env"],
-                                **config.env_options())
-        self.agent, self.buffer = make_learner(config, self.env, seed, self.device)
+        self.env = self._make_env(seed["env"])
+        self.agent, self.buffer = make_learner(
+            config if self.keeps_buffer else config.replace(buffer_size=1), self.env, seed,
+            self.device)
         self.curriculum = (parse_curriculum(config.curriculum) if config.curriculum
                            else None)
         self.goal_parameter: float | None = None
@@ -131,6 +138,10 @@ class Trainer:
         self._metric_sum = torch.zeros(len(METRIC_KEYS), device=self.device)
         self._metric_count = 0
         self._stop_signal: int | None = None
+
+    def _make_env(self, seed: int) -> Any:
+        return mintime.make(self.config.env, formulation=self.config.formulation, seed=seed,
+                            **self.config.env_options())
 
     # -- state ------------------------------------------------------------------------------
     def _state(self) -> dict[str, Any]:
@@ -182,6 +193,10 @@ class Trainer:
         if resume_state is not None:
             self._restore(resume_state)
             self._open_logs(resume_state["logs"])
+            if getattr(self.env.unwrapped, "needs_reset", False):
+                # A robot (or a remote env) is where it is, not where the checkpoint was.
+                self._apply_curriculum()
+                self.obs, _ = self.env.reset()
         else:  # a new run, or one resumed before its first checkpoint: from step 0
             self._open_logs({} if resuming else None)
             self._apply_curriculum()
@@ -411,6 +426,11 @@ def check_task(config: TrainConfig) -> None:
     options = config.env_options()
     if options.get("time_limit") == "auto":
         options["time_limit"] = 1
+    if config.mode == "remote":  # the env is on the env server: check the names only
+        from mintime.envs.registry import split_options
+
+        split_options(config.env, config.formulation, options)
+        return
     env = mintime.make(config.env, formulation=config.formulation, **options)
     # The networks must fit the observations (a pixel encoder needs a large enough image).
     make_learner(config.replace(buffer_size=min(config.buffer_size, 1000)), env, seeds(0),
@@ -454,14 +474,16 @@ def choose_time_limit(config: TrainConfig, run: RunDir) -> TrainConfig:
     return config
 
 
-def train(config: TrainConfig, run_dir: str | Path, quiet: bool = False) -> int:
+def train(config: TrainConfig, run_dir: str | Path, quiet: bool = False,
+          token: str | None = None) -> int:
     """Start a new run in `run_dir` (refused if it exists)."""
     run = RunDir.create(run_dir, config)
     config = choose_time_limit(config, run)
-    return _trainer_class(config)(config, run, quiet).train()
+    return _trainer_class(config)(config, run, quiet, token).train()
 
 
-def resume(run_dir: str | Path, steps: int | None = None, quiet: bool = False) -> int:
+def resume(run_dir: str | Path, steps: int | None = None, quiet: bool = False,
+           token: str | None = None) -> int:
     """Continue the run in `run_dir` from its newest valid checkpoint (`steps`: a new budget)."""
     run = RunDir.open(run_dir)
     config = run.config()
@@ -473,7 +495,7 @@ def resume(run_dir: str | Path, steps: int | None = None, quiet: bool = False) -
     if state is None:
         print(f"warning: {run.path} has no checkpoint; starting it again from step 0",
               file=sys.stderr)
-    return _trainer_class(config)(config, run, quiet).train(state, resuming=True)
+    return _trainer_class(config)(config, run, quiet, token).train(state, resuming=True)
 
 
 def _trainer_class(config: TrainConfig) -> type[Trainer]:

@@ -172,10 +172,18 @@ def make(
     (`time_limit`, `reset_penalty` for min-time; `episode_length` for guiding and contact).
     `seed` seeds the first `reset()`; `reset(seed=...)` reseeds.
     """
+    env_options, formulation_options = split_options(env_id, formulation, options)
+    env = make_goal_env(env_id, seed, **env_options)
+    return get_formulation(formulation)(env, **formulation_options)
+
+
+def split_options(env_id: str, formulation: str, options: dict[str, Any]
+                  ) -> tuple[dict[str, Any], dict[str, Any]]:
+    """`options` split into the env's and the formulation's, each with its defaults filled
+    in; a ValueError naming the accepted options for one that is neither."""
     spec = get_spec(env_id)
-    formulation_cls = get_formulation(formulation)
     env_options = spec.defaults_for(formulation)
-    formulation_options = dict(formulation_cls.options)
+    formulation_options = dict(get_formulation(formulation).options)
     for key, value in options.items():
         if key in formulation_options:
             formulation_options[key] = value
@@ -187,8 +195,12 @@ def make(
                 f"{env_id} with formulation {formulation!r} takes no option {key!r}; "
                 f"accepted: {', '.join(accepted)}"
             )
-    env = spec.factory(seed=seed, **env_options)
-    return formulation_cls(env, **formulation_options)
+    return env_options, formulation_options
+
+
+def make_goal_env(env_id: str, seed: int | None = None, **env_options: Any) -> GoalEnv:
+    """The bare GoalEnv (no formulation): what `mintime env-server` serves."""
+    return get_spec(env_id).factory(seed=seed, **env_options)
 
 
 def _register_with_gymnasium() -> None:

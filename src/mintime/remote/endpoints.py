@@ -14,6 +14,13 @@ Delivery (go-back-N with persisted acknowledgements):
   ``received`` and resends when the incarnation changes (a restarted learner) or when no ack has
   advanced for ``resend_after`` seconds (lost messages, a cut link).
 
+A robot side may open its stream with a *hello*: its run's config (``hello=`` arrays, e.g. the
+config as JSON bytes), resent with each heartbeat until an ack says the learner holds it. A
+learner that ``require_hello`` takes no transition before it, so it can build its agent and
+replay buffer from the robot's config first. At the end the robot calls `RobotEndpoint.finish`:
+its pings then say ``done``, and the learner's `LearnerEndpoint.robot_done` turns True once it
+holds every transition.
+
 Neither endpoint has threads: call ``poll`` regularly (the robot once per control cycle with
 ``timeout=0``; it never blocks then). ZeroMQ reconnects TCP links by itself in the background.
 """
@@ -36,6 +43,7 @@ from mintime.remote import wire
 from mintime.remote.wire import (
     ACK,
     DEFAULT_MAX_MESSAGE_BYTES,
+    HELLO,
     PING,
     POLICY,
     TRANSITIONS,
@@ -132,11 +140,18 @@ class LearnerEndpoint:
         *,
         resume_from: int = 0,
         stream: str | None = None,
+        hello: Mapping[str, np.ndarray] | None = None,
+        require_hello: bool = False,
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
         peer_timeout: float = 5.0,
     ) -> None:
         self._key = wire.token_key(token)
         self._stream = stream
+        self.hello: dict[str, np.ndarray] | None = None if hello is None else dict(hello)
+        """The robot stream's hello (its run's config), once received (or given on resume)."""
+        self._require_hello = require_hello
+        self.robot_done = False
+        """The robot said its run is over, and every transition it sent is here."""
         self._max = max_message_bytes
         self._peer_timeout = peer_timeout
         self._incarnation = os.urandom(8).hex()
@@ -225,12 +240,17 @@ class LearnerEndpoint:
             try:
                 if frames is None:
                     raise MessageError(f"more than {_MAX_FRAMES} frames")
-                message = wire.decode(self._key, body, self._max, frozenset([TRANSITIONS, PING]))
+                message = wire.decode(self._key, body, self._max,
+                                      frozenset([HELLO, TRANSITIONS, PING]))
                 self._check_stream(message.meta.get("stream"))
                 if message.type == TRANSITIONS:
                     batch = self._accept(message)
                     if batch is not None:
                         batches.append(batch)
+                elif message.type == HELLO and self.hello is None:
+                    self.hello = message.arrays  # (a repeat, after the ack was lost, is ignored)
+                elif message.type == PING and message.meta.get("done") is True:
+                    self.robot_done = message.seq == self._received
             except MessageError as e:
                 _count_rejection(self._rejections, peer, e)
                 continue
@@ -255,6 +275,8 @@ class LearnerEndpoint:
         if not arrays or len(lengths) != 1 or not 0 < (n := lengths.pop()) <= MAX_BATCH:
             raise MessageError(f"a transitions message stacks 1..{MAX_BATCH} rows in every array")
         first = message.seq
+        if self.hello is None and self._require_hello:
+            return None  # the robot resends once its hello is acknowledged
         if first > self._received:
             self.gaps += 1
             return None  # a gap: something before it was lost; the robot will go back
@@ -296,7 +318,8 @@ class LearnerEndpoint:
             self._socket.send_multipart([peer, *self._policy_frames], zmq.NOBLOCK)
 
     def _ack_meta(self) -> dict[str, int | str]:
-        return {"persisted": self._persisted, "incarnation": self._incarnation}
+        return {"persisted": self._persisted, "incarnation": self._incarnation,
+                "hello": self.hello is not None}
 
     def _send(self, peer: bytes, type_: str, seq: int, arrays=None, meta=None) -> None:
         frames = wire.encode(self._key, type_, seq, arrays, meta)
@@ -341,9 +364,13 @@ class RobotEndpoint:
         resend_after: float = 1.0,
         window: int = 4096,
         max_unpersisted: int | None = None,
+        hello: Mapping[str, np.ndarray] | None = None,
     ) -> None:
         self._key = wire.token_key(token)
         self.stream = stream or os.urandom(8).hex()
+        self._hello = None if hello is None else {k: np.array(v) for k, v in hello.items()}
+        self._hello_acked = hello is None  # transitions wait until the learner holds it
+        self._done = False
         """The id of this robot's stream of transitions."""
         self._address = address
         self._max = max_message_bytes
@@ -378,6 +405,7 @@ class RobotEndpoint:
                 self._store({name: a[i] for name, a in unpersisted.arrays.items()})
         self._context = zmq.Context.instance()
         self._socket = self._open()
+        self._heartbeat_now()
 
     @classmethod
     def connect(cls, address: str, token: str, **kwargs) -> RobotEndpoint:
@@ -517,8 +545,20 @@ class RobotEndpoint:
             self._last_progress = now
         self._transmit()
         if now - self._last_sent > self._heartbeat:
-            self._send(PING, self._next_seq, None)
+            self._heartbeat_now()
         return newer
+
+    def _heartbeat_now(self) -> None:
+        """A ping, or the hello while the learner does not hold it."""
+        if self._hello_acked:
+            self._send(PING, self._next_seq, None)
+        else:
+            self._send(HELLO, self._next_seq, self._hello)
+
+    def finish(self) -> None:
+        """Say that the run is over (no more transitions): the learner can checkpoint all."""
+        self._done = True
+        self._heartbeat_now()
 
     def _on_ack(self, message: wire.Message) -> None:
         received = message.seq
@@ -537,6 +577,8 @@ class RobotEndpoint:
                 f"the learner holds {received} transitions, but {self._pending_base} were "
                 "already dropped here as persisted: was it restarted without --resume?"
             )
+        if self._hello is not None:
+            self._hello_acked = message.meta.get("hello") is True
         if incarnation != self._incarnation:
             self._incarnation = incarnation  # a (re)started learner: resend from what it holds
             self._cursor = received
@@ -550,7 +592,8 @@ class RobotEndpoint:
 
     def _transmit(self) -> None:
         """Send pending transitions from the cursor, in batches, within the window."""
-        while self._cursor < self._next_seq and self._cursor - self._acked < self._window:
+        while (self._hello_acked and self._cursor < self._next_seq
+               and self._cursor - self._acked < self._window):
             start = self._cursor - self._pending_base
             stop = min(start + self._batch_rows, len(self._pending))
             rows = [self._pending[i] for i in range(start, stop)]
@@ -564,6 +607,8 @@ class RobotEndpoint:
     def _send(self, type_: str, seq: int, arrays) -> bool:
         version = -1 if self._policy is None else self._policy.version
         meta = {"policy_version": version, "stream": self.stream}
+        if self._done:
+            meta["done"] = True
         frames = wire.encode(self._key, type_, seq, arrays, meta)
         try:
             self._socket.send_multipart(frames, zmq.NOBLOCK)

@@ -46,12 +46,16 @@ ALLOWED_DTYPES = frozenset(
     ["|b1", "|u1", "|i1", "<u2", "<i2", "<u4", "<i4", "<u8", "<i8", "<f2", "<f4", "<f8"]
 )
 
-#: Message types. Robot -> learner: transitions, ping. Learner -> robot: ack, policy.
+#: Message types. Robot -> learner: hello (the run's config), transitions, ping. Learner ->
+#: robot: ack, policy. Actor -> env server (`--mode remote`): call; env server -> actor: reply.
+HELLO = "hello"
 TRANSITIONS = "transitions"
 PING = "ping"
 ACK = "ack"
 POLICY = "policy"
-MESSAGE_TYPES = frozenset([TRANSITIONS, PING, ACK, POLICY])
+CALL = "call"
+REPLY = "reply"
+MESSAGE_TYPES = frozenset([HELLO, TRANSITIONS, PING, ACK, POLICY, CALL, REPLY])
 
 
 class TransportError(Exception):

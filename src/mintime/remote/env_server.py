@@ -1,0 +1,314 @@
+"""`--mode remote` (ReLoD's remote-only): a thin env server on the robot's computer.
+
+    robot's computer:  mintime env-server --listen tcp://0.0.0.0:5556 --token SECRET
+    workstation:       mintime train --env ENV --mode remote --remote tcp://ROBOT:5556 \\
+                           --token SECRET ...
+
+The robot's computer runs only the GoalEnv (physics or the robot's driver, and the goal
+test); the workstation runs everything else: the formulation (rewards, time limit, reset
+penalty), the actor, the learner (in its own process, as `--mode async`) and the run
+directory. Each `reset` / `step` is one signed request and one reply on the wire of
+`mintime.remote.wire` (types `call` and `reply`); observations travel as raw arrays (pixels as
+uint8), the info's scalars in the header.
+
+Requests carry a number. A request that gets no reply within `RESEND_AFTER` s is sent again
+with the same number, and the server answers a repeat from its cache instead of stepping
+twice, so a dropped link costs time but never a double step. After `CALL_TIMEOUT` s without an
+answer the client raises `TransportError` (one line on stderr, exit status 2; the last
+checkpoint is kept).
+
+The env's state stays on the robot's computer: a remote env cannot be restored exactly, so a
+resumed run starts with a reset (as a physical robot does).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import sys
+import time
+import traceback
+from typing import Any
+
+import numpy as np
+import zmq
+
+from mintime.async_loop import AsyncTrainer
+from mintime.envs.base import GoalEnv
+from mintime.errors import UserError
+from mintime.remote import wire
+from mintime.remote.endpoints import _count_rejection, _recv_frames, _socket_options
+from mintime.remote.spaces import from_json_bytes, json_bytes, space_from_dict, space_to_dict
+from mintime.remote.wire import CALL, REPLY, MessageError, TransportError
+
+RESEND_AFTER = 1.0
+CALL_TIMEOUT = 10.0
+_MAX_FRAMES = 64
+METHODS = ("make", "reset", "step", "close")
+
+
+def obs_arrays(obs: Any) -> dict[str, np.ndarray]:
+    if isinstance(obs, dict):
+        return {f"obs.{k}": np.asarray(v) for k, v in obs.items()}
+    return {"obs": np.asarray(obs)}
+
+
+def obs_from_arrays(arrays: dict[str, np.ndarray]) -> Any:
+    if "obs" in arrays:
+        return arrays["obs"]
+    return {name[4:]: a for name, a in arrays.items() if name.startswith("obs.")}
+
+
+def info_meta(info: dict[str, Any]) -> dict[str, Any]:
+    """The info's scalars (goal_reached, goal_distance, ...), at most `MAX_META_ITEMS`."""
+    out: dict[str, Any] = {}
+    for key, value in info.items():
+        if isinstance(value, bool | np.bool_):
+            out[key] = bool(value)
+        elif isinstance(value, int | float | np.integer | np.floating):
+            out[key] = float(value) if isinstance(value, float | np.floating) else int(value)
+        if len(out) == wire.MAX_META_ITEMS - 2:
+            break
+    return out
+
+
+class EnvServer:
+    """Serves one GoalEnv at a time to the client that last asked to `make` it."""
+
+    def __init__(self, listen: str, token: str, quiet: bool = False) -> None:
+        self._key = wire.token_key(token)
+        self.quiet = quiet
+        self.env: GoalEnv | None = None
+        self._client: str | None = None
+        self._last: tuple[str, int, list[bytes]] | None = None  # (client, id, reply frames)
+        self._rejections: dict[bytes, int] = {}
+        self.requests = 0
+        self._stop: int | None = None
+        self._socket = zmq.Context.instance().socket(zmq.ROUTER)
+        _socket_options(self._socket, wire.DEFAULT_MAX_MESSAGE_BYTES)
+        try:
+            self._socket.bind(listen)
+        except zmq.ZMQError as e:
+            self._socket.close()
+            raise UserError(f"cannot listen on {listen}: {e}") from None
+        self.address = self._socket.getsockopt_string(zmq.LAST_ENDPOINT)
+
+    def serve(self) -> int:
+        previous = {sig: signal.signal(sig, self._on_signal)
+                    for sig in (signal.SIGINT, signal.SIGTERM)}
+        if not self.quiet:
+            print(f"env-server: listening on {self.address}", file=sys.stderr, flush=True)
+        try:
+            while self._stop is None:
+                if self._socket.poll(100, zmq.POLLIN):
+                    self._handle(_recv_frames(self._socket, _MAX_FRAMES))
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+            if self.env is not None:
+                self.env.close()
+            self._socket.close()
+        return 0
+
+    def _handle(self, frames: list[bytes] | None) -> None:
+        peer, body = (frames[0], frames[1:]) if frames else (b"", [])
+        try:
+            if frames is None:
+                raise MessageError("too many frames")
+            message = wire.decode(self._key, body, wire.DEFAULT_MAX_MESSAGE_BYTES,
+                                  frozenset([CALL]))
+            client, method = message.meta.get("client"), message.meta.get("method")
+            if not isinstance(client, str) or method not in METHODS:
+                raise MessageError(f"a call names a client and one of {', '.join(METHODS)}")
+        except MessageError as e:
+            _count_rejection(self._rejections, peer, e)
+            return
+        if self._last is not None and self._last[:2] == (client, message.seq):
+            self._reply(peer, self._last[2])  # a resent request: the same answer, no new step
+            return
+        try:
+            arrays, meta = self._call(client, method, message)
+        except (UserError, ValueError, MessageError) as error:
+            arrays, meta = {}, {"error": str(error)[:2000]}
+        except Exception as error:  # the env failed: tell the client, keep serving
+            traceback.print_exc(file=sys.stderr)
+            arrays, meta = {}, {"error": f"{type(error).__name__}: {error}"[:2000]}
+        frames = wire.encode(self._key, REPLY, message.seq, arrays, meta)
+        self._last = (client, message.seq, frames)
+        self.requests += 1
+        self._reply(peer, frames)
+
+    def _call(self, client: str, method: str, message: wire.Message
+              ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        if method == "make":
+            from mintime.envs.registry import make_goal_env
+
+            request = from_json_bytes(message.arrays.get("request", np.zeros(0, np.uint8)))
+            if self.env is not None:
+                self.env.close()
+                self.env = None
+            self.env = make_goal_env(str(request["env"]), request.get("seed"),
+                                     **dict(request.get("options", {})))
+            self._client = client
+            spaces = {"observation": space_to_dict(self.env.observation_space),
+                      "action": space_to_dict(self.env.action_space)}
+            if not self.quiet:
+                print(f"env-server: serving {request['env']} to client {client}",
+                      file=sys.stderr, flush=True)
+            return {"spaces": json_bytes(spaces)}, {}
+        if self.env is None or client != self._client:
+            raise MessageError("no env made for this client (call make first)")
+        if method == "reset":
+            seed = message.meta.get("seed")
+            options = {"keep_goal": True} if message.meta.get("keep_goal") else None
+            seed = seed if type(seed) is int and seed >= 0 else None
+            obs, info = self.env.reset(seed=seed, options=options)
+            return obs_arrays(obs), info_meta(info)
+        if method == "step":
+            obs, _, _, _, info = self.env.step(message.arrays["action"])
+            return obs_arrays(obs), info_meta(info)
+        self.env.close()
+        self.env = None
+        return {}, {}
+
+    def _reply(self, peer: bytes, frames: list[bytes]) -> None:
+        with contextlib.suppress(zmq.Again):
+            self._socket.send_multipart([peer, *frames], zmq.NOBLOCK)
+
+    def _on_signal(self, signum: int, frame: Any) -> None:
+        del frame
+        self._stop = signum
+
+
+class RemoteGoalEnv(GoalEnv):
+    """The GoalEnv of an env server, on the workstation: each reset and step is one call."""
+
+    def __init__(self, address: str, token: str, env_id: str, env_options: dict[str, Any],
+                 seed: int | None = None, call_timeout: float = CALL_TIMEOUT) -> None:
+        self._key = wire.token_key(token)
+        self._address = address
+        self._call_timeout = call_timeout
+        self._client = os.urandom(8).hex()
+        self._seq = 0
+        self._socket: zmq.Socket | None = None
+        self._open()
+        self._info: dict[str, Any] = {"goal_reached": False, "goal_distance": 1.0}
+        self.needs_reset = False
+        self.calls = 0
+        self.resends = 0
+        reply = self._call("make", {"request": json_bytes(
+            {"env": env_id, "options": env_options, "seed": seed})})
+        spaces = from_json_bytes(reply.arrays["spaces"])
+        self.observation_space = space_from_dict(spaces["observation"])
+        self.action_space = space_from_dict(spaces["action"])
+
+    def _open(self) -> None:
+        if self._socket is not None:
+            self._socket.close()
+        self._socket = zmq.Context.instance().socket(zmq.DEALER)
+        _socket_options(self._socket, wire.DEFAULT_MAX_MESSAGE_BYTES)
+        try:
+            self._socket.connect(self._address)
+        except zmq.ZMQError as e:
+            raise UserError(f"cannot connect to {self._address}: {e}") from None
+
+    def _call(self, method: str, arrays: dict[str, np.ndarray] | None = None,
+              **meta: Any) -> wire.Message:
+        self._seq += 1
+        frames = wire.encode(self._key, CALL, self._seq, arrays,
+                             {"client": self._client, "method": method, **meta})
+        deadline = time.monotonic() + self._call_timeout
+        while time.monotonic() < deadline:
+            self._socket.send_multipart(frames)
+            resend = time.monotonic() + RESEND_AFTER
+            while (wait := min(resend, deadline) - time.monotonic()) > 0:
+                if not self._socket.poll(int(wait * 1000) + 1, zmq.POLLIN):
+                    continue
+                try:
+                    reply = wire.decode(self._key, self._socket.recv_multipart(),
+                                        wire.DEFAULT_MAX_MESSAGE_BYTES, frozenset([REPLY]))
+                except MessageError:
+                    continue
+                if reply.seq != self._seq:
+                    continue  # the answer to an earlier, resent request
+                self.calls += 1
+                if "error" in reply.meta:
+                    raise UserError(f"env server at {self._address}: {reply.meta['error']}")
+                return reply
+            self.resends += 1
+            self._open()  # a fresh connection, in case the old one is dead
+        raise TransportError(f"the env server at {self._address} did not answer {method!r} "
+                             f"within {self._call_timeout:g} s")
+
+    def reset(self, *, seed: int | None = None,
+              options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+        keep = bool(options) and bool(options.get("keep_goal"))
+        reply = self._call("reset", seed=-1 if seed is None else int(seed), keep_goal=keep)
+        self._info = dict(reply.meta)
+        self.needs_reset = False
+        return obs_from_arrays(reply.arrays), dict(self._info)
+
+    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
+        if self.needs_reset:
+            raise RuntimeError("a remote env resumed from a checkpoint must be reset first")
+        action = np.asarray(action, dtype=np.float32).reshape(self.action_space.shape)
+        reply = self._call("step", {"action": action})
+        self._info = dict(reply.meta)
+        return obs_from_arrays(reply.arrays), 0.0, False, False, dict(self._info)
+
+    def goal_reached(self) -> bool:
+        return bool(self._info.get("goal_reached", False))
+
+    def goal_distance(self) -> float:
+        return float(self._info.get("goal_distance", 1.0))
+
+    def get_state(self) -> dict[str, Any]:
+        return {"remote": self._address}  # the state stays on the robot's computer
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        del state
+        self.needs_reset = True
+
+    def close(self) -> None:
+        if self._socket is None:
+            return
+        with contextlib.suppress(TransportError, UserError):
+            self._call_timeout = min(self._call_timeout, 2.0)
+            self._call("close")
+        self._socket.close()
+        self._socket = None
+
+
+def make_remote(config: Any, token: str, seed: int) -> Any:
+    """The run's task with its GoalEnv on the env server and its formulation here."""
+    from mintime.envs.registry import get_formulation, split_options
+
+    env_options, formulation_options = split_options(config.env, config.formulation,
+                                                     config.env_options())
+    env = RemoteGoalEnv(config.remote, token, config.env, env_options, seed)
+    return get_formulation(config.formulation)(env, **formulation_options)
+
+
+def add_arguments(parser: Any) -> None:
+    parser.add_argument("--listen", required=True, metavar="ADDRESS",
+                        help="where to listen, e.g. tcp://0.0.0.0:5556")
+    parser.add_argument("--token", metavar="SECRET",
+                        help="the shared token (default: the MINTIME_TOKEN environment variable)")
+    parser.add_argument("--quiet", action="store_true")
+
+
+def command(args: Any) -> int:
+    from mintime.remote.learner import token_from
+
+    return EnvServer(args.listen, token_from(args), args.quiet).serve()
+
+
+
+class RemoteTrainer(AsyncTrainer):
+    """`--mode remote`: `--mode async` with the GoalEnv on an env server."""
+
+    def _make_env(self, seed: int) -> Any:
+        if not self.token:
+            raise UserError("--mode remote needs --token SECRET (or MINTIME_TOKEN)")
+        return make_remote(self.config, self.token, seed)

@@ -1,0 +1,83 @@
+"""What the training loop sends through `mintime.remote`: transitions and acting weights.
+
+- A transition is one message row of named arrays: ``obs``, ``action``, ``reward``,
+  ``next_obs``, ``terminated``; a `Dict` observation's parts go as ``obs.pixels``,
+  ``obs.proprio``, ... (so pixel frames cross the wire as uint8, never as floats).
+- A policy is the parameters the robot side needs to act: the actor's, and for pixel SAC the
+  encoder's too (its actor reads the critic's encoder). Names are ``actor.<param>`` and
+  ``encoder.<param>``; values float32 arrays.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+import torch
+
+from mintime.remote.wire import MessageError
+
+
+def transition_arrays(obs: Any, action: Any, reward: float, next_obs: Any,
+                      terminated: bool) -> dict[str, np.ndarray]:
+    out: dict[str, np.ndarray] = {}
+    for prefix, value in (("obs", obs), ("next_obs", next_obs)):
+        if isinstance(value, Mapping):
+            out.update({f"{prefix}.{k}": np.asarray(v) for k, v in value.items()})
+        else:
+            out[prefix] = np.asarray(value, dtype=np.float32)
+    out["action"] = np.asarray(action, dtype=np.float32)
+    out["reward"] = np.asarray(reward, dtype=np.float32)
+    out["terminated"] = np.asarray(bool(terminated))
+    return out
+
+
+def transition_rows(arrays: Mapping[str, np.ndarray]) -> list[tuple[Any, ...]]:
+    """The ``(obs, action, reward, next_obs, terminated)`` rows of a received batch."""
+    def part(prefix: str, i: int) -> Any:
+        if prefix in arrays:
+            return arrays[prefix][i]
+        return {name[len(prefix) + 1:]: a[i] for name, a in arrays.items()
+                if name.startswith(prefix + ".")}
+
+    try:
+        n = len(arrays["action"])
+        return [(part("obs", i), arrays["action"][i], float(arrays["reward"][i]),
+                 part("next_obs", i), bool(arrays["terminated"][i])) for i in range(n)]
+    except (KeyError, IndexError, TypeError) as error:
+        raise MessageError(f"not a batch of transitions ({error})") from None
+
+
+def acting_modules(agent: Any) -> dict[str, torch.nn.Module]:
+    """The modules `agent.act` uses: the actor, and a pixel agent's encoder."""
+    modules = {"actor": agent.actor}
+    if hasattr(agent, "encoder"):
+        modules["encoder"] = agent.encoder
+    return modules
+
+
+def policy_arrays(agent: Any) -> dict[str, np.ndarray]:
+    return {f"{name}.{key}": value.detach().cpu().numpy()
+            for name, module in acting_modules(agent).items()
+            for key, value in module.state_dict().items()}
+
+
+def load_policy_arrays(agent: Any, arrays: Mapping[str, np.ndarray]) -> None:
+    """Copy received weights into `agent`'s acting modules; a MessageError (and nothing
+    changed) if they are not exactly that agent's parameters."""
+    staged: list[tuple[torch.Tensor, np.ndarray]] = []
+    expected = set()
+    for name, module in acting_modules(agent).items():
+        for key, tensor in module.state_dict().items():
+            full = f"{name}.{key}"
+            expected.add(full)
+            value = arrays.get(full)
+            if value is None or tuple(value.shape) != tuple(tensor.shape):
+                raise MessageError(f"policy parameter {full} missing or of the wrong shape")
+            staged.append((tensor, value))
+    if set(arrays) != expected:
+        raise MessageError(f"policy has unknown parameters {sorted(set(arrays) - expected)[:3]}")
+    with torch.no_grad():
+        for tensor, value in staged:
+            tensor.copy_(torch.from_numpy(np.asarray(value)).to(tensor.dtype))
