@@ -233,14 +233,16 @@ def test_realtime_pacing_at_20ms() -> None:
     task, _ = make_task(realtime=True, dt=0.02)
     task.reset()
     time.sleep(0.1)  # a pause before the first step is not an over-run
-    starts = []
+    starts, late = [], 0
     for _ in range(51):
         _, _, _, _, info = task.step(np.zeros(2))
         starts.append(time.perf_counter())
         assert info["lateness"] >= 0.0
+        late += info["lateness"] > 0.001
     period = float(np.mean(np.diff(starts[1:])))
     assert abs(period - 0.02) < 0.001, period
-    assert task.overruns <= 5
+    # Over-runs (a loaded machine has some) are counted, and reported step by step.
+    assert task.overruns == late
     assert isinstance(task.device, SafeDevice) and task.device.watchdog is not None
     task.close()
 
@@ -412,4 +414,20 @@ def test_step_overhead_is_small() -> None:
         task.step(action)
         costs.append(time.perf_counter() - start)
     assert float(np.median(costs)) < 0.0005, np.median(costs)
+    task.close()
+
+
+def test_the_watchdog_stops_a_stalled_realtime_task() -> None:
+    """Real time at dt = 20 ms, action repeat 2: no stop between paced steps; 150 ms without a
+    step (the learner stalled) and the watchdog (2 steps = 40 ms) has stopped the robot."""
+    task, device = make_task(realtime=True, dt=0.02, action_repeat=2)
+    task.reset()
+    for _ in range(10):
+        task.step(np.ones(2))
+    safe = task.device
+    assert isinstance(safe, SafeDevice) and safe.watchdog is not None
+    assert safe.watchdog.timeout == pytest.approx(0.04)
+    assert safe.watchdog_stops == 0
+    time.sleep(0.15)
+    assert safe.watchdog_stops == 1 and np.all(device.velocity == 0.0)
     task.close()

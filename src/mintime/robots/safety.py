@@ -16,7 +16,8 @@
   positions never leave the box (property-tested); starting outside, only motion that brings
   the position closer to the box is let through.
 - A `Watchdog` thread stops the device when no command came within ``watchdog_cycles * dt``
-  (2 cycles, issue 8); it is paused during `reset` and re-armed by the next command.
+  (2 cycles, issue 8; or `watchdog_timeout`); it rests after a stop and during `reset`, and the
+  next command re-arms it.
   `watchdog_stops` counts its stops.
 - Any exception raised by the wrapped device's connect / read / command / reset, including a
   KeyboardInterrupt arriving during the call, stops the device (best effort) and is re-raised.
@@ -246,14 +247,16 @@ class SafeDevice:
 
     `limits`: None clips to the device's command range only (commands still made finite).
     `dt`: the command period in seconds (default ``limits.dt``); the watchdog's timeout is
-    ``watchdog_cycles * dt`` (``watchdog_cycles=0``: no watchdog; simulated devices in
+    ``watchdog_cycles * dt``, or `watchdog_timeout` seconds when given (with an action repeat,
+    RobotTask uses 2 *steps*: the silence between two steps is the agent's, and it spans a whole
+    step's frame wait and policy; ``watchdog_cycles=0``: no watchdog; simulated devices in
     non-real-time runs use none, since a stop from a thread would make them irreproducible).
     Counters: `commands`, `nonfinite`, `box_stops`, `watchdog_stops`.
     """
 
     def __init__(self, device: Device, limits: SafetyLimits | None = None,
                  box: WorkspaceBox | None = None, watchdog_cycles: int = WATCHDOG_CYCLES,
-                 dt: float | None = None) -> None:
+                 dt: float | None = None, *, watchdog_timeout: float | None = None) -> None:
         self.device = device
         self.limits = limits
         self.box = box
@@ -266,7 +269,7 @@ class SafeDevice:
         self.dt = float(dt) if dt is not None else (limits.dt if limits is not None else None)
         if limits is not None and self.dt is not None and abs(self.dt - limits.dt) > 1e-12:
             raise ValueError(f"SafeDevice dt {self.dt} differs from the limits' dt {limits.dt}")
-        if (watchdog_cycles or box is not None) and self.dt is None:
+        if ((watchdog_cycles and watchdog_timeout is None) or box is not None) and self.dt is None:
             raise ValueError("SafeDevice needs dt (the command period) for a watchdog or a box")
         self._low, self._high = self.action_low, self.action_high
         if limits is not None:
@@ -282,9 +285,11 @@ class SafeDevice:
         self._closed = False
         self.watchdog: Watchdog | None = None
         if watchdog_cycles:
-            assert self.dt is not None
-            self.watchdog = Watchdog(watchdog_cycles * self.dt, self._on_watchdog,
-                                     name=f"{self.name} watchdog")
+            timeout = watchdog_timeout
+            if timeout is None:
+                assert self.dt is not None
+                timeout = watchdog_cycles * self.dt
+            self.watchdog = Watchdog(timeout, self._on_watchdog, name=f"{self.name} watchdog")
 
     # -- the Device interface --------------------------------------------------------------------
     def connect(self) -> None:
@@ -319,6 +324,8 @@ class SafeDevice:
                 raise
 
     def stop(self) -> None:
+        """Stop now; the watchdog rests until the next command."""
+        self.pause_watchdog()
         with self._lock:
             self.previous = np.zeros_like(self.action_low)
             self.device.stop()

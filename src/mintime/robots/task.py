@@ -125,6 +125,13 @@ class RobotTask(GoalEnv):
     simulated device has none: a stop from a thread would make it irreproducible).
     `frame_after`: which command the step's frame must be captured after ("last", "first",
     "none"). `seed`: seeds the first reset (as sim-visual-reacher).
+
+    With a real camera, "last" waits up to a frame period (33 ms at 30 fps) after the step's
+    last command. That fits a 40 ms step with no action repeat; with an action repeat (the next
+    command is due one sub-cycle later, 8 ms for A.3's guiding tasks) it makes every step late:
+    use ``frame_after="first"`` there (the frame then arrives during the repeated commands).
+    A `SafeDevice` passed in keeps its own watchdog; give it ``watchdog_timeout=2 * dt`` (two
+    steps) when the task repeats actions.
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 25}
@@ -155,8 +162,12 @@ class RobotTask(GoalEnv):
             self.device = device
         else:
             use_watchdog = self.realtime if watchdog is None else bool(watchdog)
+            # The watchdog's cycle is the step: with an action repeat, the silence between the
+            # last command of a step and the first of the next holds the frame wait and the
+            # policy, and 2 command cycles (16 ms at 8 ms) would stop the robot between steps.
             self.device = SafeDevice(device, safety, watchdog_cycles=WATCHDOG_CYCLES
-                                     if use_watchdog else 0, dt=self.command_dt)
+                                     if use_watchdog else 0, dt=self.command_dt,
+                                     watchdog_timeout=WATCHDOG_CYCLES * self.dt)
         self.camera = camera
         self.goal = goal
         self.target = target
