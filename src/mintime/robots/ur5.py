@@ -1,0 +1,394 @@
+"""UR5-VisualReacher (Sec. 6, Table 2): a UR5 with a wrist camera reaches a red disc drawn on a
+monitor; the episode ends when red covers at least 1.5% of the image.
+
+The task (`make(**options) -> RobotTask`), after the paper and the ReLoD code it cites
+(``relod/envs/visual_ur5_min_time_reacher/env.py`` and ``visual_ur5_reacher/ur_setup.py``,
+setup "Visual-UR5-min-time"):
+
+- **Control**: joint velocities by ``speedJ`` at 25 Hz (dt 40 ms) over RTDE (the ur-rtde
+  package). Five joints move: base, shoulder, elbow, wrist 1, wrist 2 (ReLoD's
+  ``dof=5``: joint indices 0..4; wrist 3 only turns the camera about its axis and stays at its
+  home angle). Speeds up to 2 rad/s at an acceleration of 1.4 rad/s^2 (ReLoD passes
+  ``speed_max=2, accel_max=1.4, speedj_a=1.4``); the acceleration limit is also the
+  `SafetyLimits` one, so that the robot tracks every command within one cycle.
+- **Joint limits** (ReLoD's "Visual-UR5-min-time" ``angles_low`` / ``angles_high``, degrees):
+  base 50..140, shoulder -120..-20, elbow 0..135, wrist 1 -220..-150, wrist 2 -120..-70. The
+  driver slows a joint as it nears a limit so that it can brake at the acceleration limit
+  before it (``v <= sqrt(2 a d)``, d the distance left), and never commands it past.
+- **Workspace box** (the same setup's ``end_effector_low`` / ``_high``, metres, UR base frame):
+  x -0.4..0.15, y 0.17..0.7, z 0.37..0.63. `SafeDevice` refuses commands whose predicted TCP
+  position leaves it; the prediction is RTDE's own forward kinematics
+  (``getForwardKinematics``) of the joint angles one cycle ahead (no Jacobian needed).
+- **Home posture** (ReLoD's ``q_ref``): (1.5707, -2.0, 2.1, -3.0415, -1.5707, 3.1415) rad, by
+  ``moveJ`` at every reset. A new target each episode: ``Target.draw`` (the monitor's disc at a
+  random place; the target stays until it is reached, Sec. 6).
+- **Goal**: red (`RED_HSV`) covers >= `goal_fraction` (1.5%, `UR5_VISUAL_REACHER_FRACTION`) of the
+  image; ``goal_distance = 1 - a3_reward / 4`` so the guiding formulation gives Appendix A.3's
+  reward. Time limit 150 steps (6 s, Table 2).
+- **Guiding version** (A.3): 150-step episodes of 40 ms steps, each action repeated 5 times at
+  8 ms (`GUIDING_OPTIONS`).
+- **Safety**: a protective stop (``isProtectiveStopped`` / safety mode 3) or a stopped robot
+  program makes `unsafe` fire, so `RobotTask.step` stops the arm and raises `RobotSafetyStop`.
+  `reset` after a protective stop unlocks it through the dashboard server only when
+  `auto_unlock` (default: only the simulated robot); a real robot wants a person to look first.
+
+``robot="sim"`` (the default) gives the driver `SimulatedUR5`'s ur_rtde fakes
+(`mintime.robots.sim_devices`): the same `UR5Device` code runs, speedJ calls included. Any other
+value is the robot's IP address; ur_rtde is imported then (``pip install mintime[ur5]``).
+With a real robot the target is drawn by `ScreenTarget` (a full-screen matplotlib window on the
+monitor, as ReLoD's MonitorTarget) and the camera is an OpenCV source (``camera=0``, a
+/dev/videoN path...).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import time
+import types
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from mintime.envs.image_goals import RED_HSV, UR5_VISUAL_REACHER_FRACTION
+from mintime.errors import UserError
+from mintime.robots.camera import make_camera
+from mintime.robots.device import RobotState, check_velocity
+from mintime.robots.safety import WATCHDOG_CYCLES, SafeDevice, SafetyLimits, WorkspaceBox
+from mintime.robots.sim_devices import SimulatedUR5
+from mintime.robots.task import MaskGoalTest, RobotTask
+from mintime.values import integer, number
+
+#: Table 2: the min-time time limit, 150 steps (6 s at 25 Hz).
+TIME_LIMIT = 150
+#: Sec. 6: 25 Hz.
+DT = 0.04
+#: ReLoD's dof=5: base, shoulder, elbow, wrist 1, wrist 2 (wrist 3 held at home).
+JOINTS = (0, 1, 2, 3, 4)
+JOINT_NAMES = ("base", "shoulder", "elbow", "wrist 1", "wrist 2", "wrist 3")
+#: ReLoD "Visual-UR5-min-time" q_ref (rad).
+HOME = (1.5707, -2.0, 2.1, -3.0415, -1.5707, 3.1415)
+#: ReLoD "Visual-UR5-min-time" angles_low / angles_high (degrees), all six joints.
+JOINT_LOW = tuple(math.radians(d) for d in (50, -120, 0, -220, -120, 50))
+JOINT_HIGH = tuple(math.radians(d) for d in (140, -20, 135, -150, -70, 190))
+#: ReLoD's VisualReacherMinTimeEnv: speed_max=2 rad/s, accel_max = speedj_a = 1.4 rad/s^2.
+SPEED_MAX = 2.0
+ACCELERATION = 1.4
+#: ReLoD "Visual-UR5-min-time" end_effector_low / _high (m, UR base frame).
+WORKSPACE_LOW = (-0.4, 0.17, 0.37)
+WORKSPACE_HIGH = (0.15, 0.7, 0.63)
+#: speedStop's deceleration (rad/s^2; ur_rtde's default is 10).
+STOP_DECELERATION = 10.0
+#: The reset's moveJ (SenseAct's reset: movej at 1.05 rad/s and 1.4 rad/s^2, ur_rtde's defaults).
+RESET_SPEED = 1.05
+RESET_ACCELERATION = 1.4
+#: A joint is stopped this far (rad) short of its limit.
+LIMIT_BUFFER = 0.001
+#: SenseAct's protective-stop policy: at most 10 unlocks in 600 s.
+MAX_UNLOCKS = 10
+UNLOCK_WINDOW = 600.0
+
+#: The task's options and their defaults (from the paper and ReLoD where they say).
+OPTIONS: dict[str, Any] = {
+    "robot": "sim",             # "sim" or the UR5's IP address
+    "camera": "sim",            # "sim" (the simulated wrist camera) or an OpenCV source
+    "image_size": (90, 160),    # ReLoD's 160 x 90 images
+    "crop": None,               # (top, left, height, width) of the camera's frames
+    "frame_stack": 3,
+    "goal_fraction": UR5_VISUAL_REACHER_FRACTION,
+    "dt": DT,
+    "action_repeat": 1,
+    "realtime": True,
+    "previous_action": True,
+    "speed_max": SPEED_MAX,
+    "acceleration": ACCELERATION,
+    "workspace": True,          # the workspace box
+    "auto_unlock": None,        # unlock protective stops at reset (None: only in simulation)
+    "seed": None,
+}
+#: Appendix A.3's guiding task: 150-step episodes of 40 ms, each action repeated 5 times at 8 ms.
+GUIDING_OPTIONS: dict[str, Any] = {"action_repeat": 5, "episode_length": 150}
+
+SdkFactory = Callable[[str], Any]
+
+
+def _connect_sdk(address: str) -> types.SimpleNamespace:
+    """ur_rtde's control, receive and dashboard interfaces connected to `address` (the SDK is
+    imported here, lazily). A UserError when ur_rtde is missing or the robot cannot be
+    reached."""
+    try:
+        import rtde_control
+        import rtde_receive
+    except ImportError:
+        raise UserError("the UR5 driver needs ur_rtde: pip install mintime[ur5]") from None
+    try:
+        control = rtde_control.RTDEControlInterface(address)
+        receive = rtde_receive.RTDEReceiveInterface(address)
+    except (RuntimeError, OSError) as error:
+        raise UserError(f"cannot reach the UR5 at {address} over RTDE: "
+                        f"{str(error).splitlines()[0] if str(error) else type(error).__name__}"
+                        ) from None
+    dashboard = None
+    with contextlib.suppress(ImportError, RuntimeError, OSError):
+        import dashboard_client
+
+        dashboard = dashboard_client.DashboardClient(address)
+        dashboard.connect()
+    return types.SimpleNamespace(control=control, receive=receive, dashboard=dashboard)
+
+
+def simulated_sdk(world: SimulatedUR5) -> SdkFactory:
+    """A `_connect_sdk` stand-in over a simulated UR5."""
+    def connect(address: str) -> types.SimpleNamespace:
+        dashboard = world.dashboard(address)
+        dashboard.connect()
+        return types.SimpleNamespace(control=world.rtde_control(address),
+                                     receive=world.rtde_receive(address), dashboard=dashboard)
+    return connect
+
+
+def braking_limits(q: np.ndarray, low: np.ndarray, high: np.ndarray, acceleration: float,
+                   cycle: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per joint, the velocity range that lets it stop before its limits: toward a limit at
+    distance d at most ``min(sqrt(2 a d), d / cycle)``, and nothing past it."""
+    up = np.maximum(high - LIMIT_BUFFER - q, 0.0)
+    down = np.maximum(q - (low + LIMIT_BUFFER), 0.0)
+    v_up = np.minimum(np.sqrt(2.0 * acceleration * up), up / cycle)
+    v_down = np.minimum(np.sqrt(2.0 * acceleration * down), down / cycle)
+    return -v_down, v_up
+
+
+class UR5Device:
+    """The UR5 over ur_rtde: joint velocities (rad/s) of `joints` by speedJ.
+
+    `address`: the robot's IP (or "sim" with `connect_sdk` a simulated factory). `cycle`: the
+    command period (s), used for the braking limits. State: position / velocity = the moving
+    joints' angles and speeds; flags: ``tcp`` (xyz m, base frame), ``protective_stop``,
+    ``program_running``, ``q`` (all six joints), ``robot_time`` (the controller's timestamp).
+    """
+
+    name = "ur5"
+
+    def __init__(self, address: str = "sim", *, connect_sdk: SdkFactory | None = None,
+                 joints: tuple[int, ...] = JOINTS, home: Any = HOME, speed_max: float = SPEED_MAX,
+                 acceleration: float = ACCELERATION, joint_low: Any = JOINT_LOW,
+                 joint_high: Any = JOINT_HIGH, cycle: float = DT,
+                 auto_unlock: bool = False) -> None:
+        self.address = str(address)
+        self._connect_sdk = connect_sdk or _connect_sdk
+        self.joints = tuple(joints)
+        self.home = np.asarray(home, dtype=np.float64)
+        self.speed_max = number("speed_max", speed_max)
+        self.acceleration = number("acceleration", acceleration)
+        self.joint_low = np.asarray(joint_low, dtype=np.float64)
+        self.joint_high = np.asarray(joint_high, dtype=np.float64)
+        self.cycle = number("cycle", cycle)
+        self.auto_unlock = bool(auto_unlock)
+        n = len(self.joints)
+        self.action_low = -self.speed_max * np.ones(n)
+        self.action_high = self.speed_max * np.ones(n)
+        self.control: Any = None
+        self.receive: Any = None
+        self.dashboard: Any = None
+        self.failed_commands = 0
+        self._unlocks: list[float] = []
+        self._closed = False
+
+    # -- the Device interface --------------------------------------------------------------------
+    def connect(self) -> None:
+        if self.control is not None:
+            return
+        sdk = self._connect_sdk(self.address)
+        self.control, self.receive, self.dashboard = sdk.control, sdk.receive, sdk.dashboard
+        self._closed = False
+
+    def _q(self) -> np.ndarray:
+        return np.asarray(self.receive.getActualQ(), dtype=np.float64)
+
+    def read(self) -> RobotState:
+        q = self._q()
+        qd = np.asarray(self.receive.getActualQd(), dtype=np.float64)
+        tcp = np.asarray(self.receive.getActualTCPPose(), dtype=np.float64)[:3]
+        stopped = bool(self.receive.isProtectiveStopped()) or self.receive.getSafetyMode() == 3
+        flags = {"tcp": tcp, "q": q, "protective_stop": stopped,
+                 "program_running": bool(self.control.isProgramRunning()),
+                 "robot_time": float(self.receive.getTimestamp())}
+        idx = list(self.joints)
+        return RobotState(q[idx], qd[idx], time.monotonic(), flags)
+
+    def full_command(self, velocity: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """The six joint speeds for `velocity` of the moving joints: clipped to the braking
+        limits of the joint limits, the other joints at 0."""
+        idx = list(self.joints)
+        low, high = braking_limits(q[idx], self.joint_low[idx], self.joint_high[idx],
+                                   self.acceleration, self.cycle)
+        full = np.zeros(6)
+        full[idx] = np.clip(velocity, low, high)
+        return full
+
+    def command(self, velocity: np.ndarray) -> None:
+        v = check_velocity(self, velocity)
+        full = self.full_command(v, self._q())
+        if not self.control.speedJ(full.tolist(), self.acceleration, 0.0):
+            self.failed_commands += 1  # protective stop, program stopped: `unsafe` reports it
+
+    def stop(self) -> None:
+        if self.control is None:
+            return
+        with contextlib.suppress(RuntimeError):
+            self.control.speedStop(STOP_DECELERATION)
+
+    def reset(self, rng: np.random.Generator) -> None:
+        """Unlock a protective stop (only with `auto_unlock`), restart the control script if
+        it stopped, then moveJ to the home posture (blocking)."""
+        self.stop()
+        if self.receive.isProtectiveStopped():
+            if not self.auto_unlock or self.dashboard is None:
+                raise UserError("the UR5 is in a protective stop: clear it on the teach pendant "
+                                "(or allow auto_unlock) before resetting")
+            now = time.monotonic()
+            self._unlocks = [t for t in self._unlocks if now - t < UNLOCK_WINDOW] + [now]
+            if len(self._unlocks) > MAX_UNLOCKS:
+                raise UserError(f"the UR5 made more than {MAX_UNLOCKS} protective stops in "
+                                f"{UNLOCK_WINDOW:.0f} s; check the set-up")
+            self.dashboard.closeSafetyPopup()
+            self.dashboard.unlockProtectiveStop()
+        if not self.control.isProgramRunning():
+            self.control.reuploadScript()
+        if not self.control.moveJ(self.home.tolist(), RESET_SPEED, RESET_ACCELERATION, False):
+            raise RuntimeError("UR5: moveJ to the home posture failed")
+
+    def unsafe(self, state: RobotState) -> str | None:
+        if state.flags.get("protective_stop"):
+            return "protective stop"
+        if not state.flags.get("program_running", True):
+            return "the robot's control script is not running"
+        return None
+
+    def close(self) -> None:
+        if self._closed or self.control is None:
+            self._closed = True
+            return
+        self._closed = True
+        self.stop()
+        for call in (self.control.stopScript, self.control.disconnect, self.receive.disconnect):
+            with contextlib.suppress(RuntimeError):
+                call()
+        if self.dashboard is not None:
+            with contextlib.suppress(RuntimeError):
+                self.dashboard.disconnect()
+
+    # -- the workspace box's prediction ----------------------------------------------------------
+    def predict(self, state: RobotState, velocity: np.ndarray, dt: float) -> np.ndarray:
+        """The TCP position (base frame) after `velocity` for `dt`: RTDE's forward kinematics
+        of the joint angles then (the braking-limited command the driver would send)."""
+        q = np.asarray(state.flags["q"], dtype=np.float64)
+        q_next = q + self.full_command(np.asarray(velocity, dtype=np.float64), q) * dt
+        return np.asarray(self.control.getForwardKinematics(q_next.tolist()),
+                          dtype=np.float64)[:3]
+
+
+class SimTarget:
+    """The simulated monitor's red disc: `draw(rng)` puts it at a new random place."""
+
+    def __init__(self, world: SimulatedUR5) -> None:
+        self.world = world
+
+    def draw(self, rng: np.random.Generator) -> None:
+        self.world.draw_target(rng)
+
+    def get_state(self) -> tuple[float, float]:
+        return self.world.target
+
+    def set_state(self, state: Any) -> None:
+        self.world.target = (float(state[0]), float(state[1]))
+
+
+class ScreenTarget:
+    """The red disc on the real monitor (a full-screen matplotlib window, as ReLoD's
+    MonitorTarget: a 160 x 90 canvas, radius 7, margin 20). Needs a display; not tested here."""
+
+    def __init__(self, width: float = 160.0, height: float = 90.0, radius: float = 7.0,
+                 margin: float = 20.0) -> None:
+        self.size = (width, height)
+        self.radius = radius
+        self.margin = margin
+        self.centre = (width / 2, height / 2)
+        self._figure: Any = None
+        self._disc: Any = None
+
+    def _open(self) -> None:
+        import matplotlib.pyplot as plt
+
+        plt.ion()
+        self._figure = plt.figure(facecolor="black")
+        axes = self._figure.add_axes((0.0, 0.0, 1.0, 1.0))
+        axes.set_xlim(0, self.size[0])
+        axes.set_ylim(0, self.size[1])
+        axes.set_facecolor("black")
+        axes.axis("off")
+        self._disc = plt.Circle(self.centre, self.radius, color="red")
+        axes.add_patch(self._disc)
+        with contextlib.suppress(AttributeError):
+            plt.get_current_fig_manager().full_screen_toggle()
+
+    def draw(self, rng: np.random.Generator) -> None:
+        if self._figure is None:
+            self._open()
+        w, h = self.size
+        r, m = self.radius, self.margin
+        self.centre = (r + m + rng.random() * (w - 2 * r - 2 * m),
+                       r + m + rng.random() * (h - 2 * r - 2 * m))
+        self._show()
+
+    def _show(self) -> None:
+        self._disc.set_center(self.centre)
+        self._figure.canvas.draw()
+        self._figure.canvas.flush_events()
+        time.sleep(0.032)  # ReLoD waits for the monitor to show it
+
+    def get_state(self) -> tuple[float, float]:
+        return self.centre
+
+    def set_state(self, state: Any) -> None:
+        self.centre = (float(state[0]), float(state[1]))
+        if self._figure is not None:
+            self._show()
+
+
+def make(**options: Any) -> RobotTask:
+    """UR5-VisualReacher as a RobotTask (options: `OPTIONS`; an unknown one is a UserError)."""
+    unknown = sorted(set(options) - set(OPTIONS))
+    if unknown:
+        raise UserError(f"ur5-visual-reacher takes no option {unknown[0]!r}; options: "
+                        f"{', '.join(OPTIONS)}")
+    o = {**OPTIONS, **options}
+    dt = number("dt", o["dt"])
+    repeat = integer("action_repeat", o["action_repeat"], 1)
+    cycle = dt / repeat
+    realtime = bool(o["realtime"])
+    sim = str(o["robot"]).strip() == "sim"
+    auto_unlock = sim if o["auto_unlock"] is None else bool(o["auto_unlock"])
+    from mintime.envs.visual import image_size_option
+
+    size = image_size_option(o["image_size"])
+    world = SimulatedUR5(HOME, cycle=cycle, image_size=size) if sim else None
+    device = UR5Device(str(o["robot"]).strip(),
+                       connect_sdk=simulated_sdk(world) if world is not None else None,
+                       speed_max=o["speed_max"], acceleration=o["acceleration"], cycle=cycle,
+                       auto_unlock=auto_unlock)
+    limits = SafetyLimits(device.speed_max, device.acceleration, cycle)
+    box = WorkspaceBox(WORKSPACE_LOW, WORKSPACE_HIGH, device.predict) if o["workspace"] else None
+    safe = SafeDevice(device, limits, box=box, dt=cycle,
+                      watchdog_cycles=WATCHDOG_CYCLES if realtime else 0)
+    if world is not None and o["camera"] == "sim":
+        camera = make_camera("sim", None, o["crop"], render=world.render)
+    else:
+        camera = make_camera(o["camera"], size, o["crop"])
+    target = SimTarget(world) if world is not None else ScreenTarget()
+    goal = MaskGoalTest(RED_HSV, o["goal_fraction"], distance="a3")
+    return RobotTask(safe, camera, goal, dt=dt, image_size=size,
+                     frame_stack=o["frame_stack"], action_repeat=repeat, realtime=realtime,
+                     target=target, previous_action=bool(o["previous_action"]),
+                     seed=o["seed"])
