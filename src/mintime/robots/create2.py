@@ -124,7 +124,9 @@ class Create2:
     """The Create 2 over its serial Open Interface (see the module docstring).
 
     `port`: the serial device. `sync`: wait after each command for the stream frame that
-    reports it (``realtime=False``). `frame_timeout`: how long to wait for a frame (s).
+    reports it (``realtime=False``). `frame_timeout`: how long to wait for a frame (s);
+    `connect_timeout`: for the first one. `dock_timeout`, `charge_timeout`: how long a reset
+    waits for the dock and for the charge (s) before it gives up with a RobotSafetyStop.
     Counters: `frames`, `missed_frames` (sync waits that timed out), `parser` statistics.
     """
 
@@ -133,7 +135,8 @@ class Create2:
     def __init__(self, port: str, *, max_speed: float = MAX_SPEED, mode: str = "safe",
                  dt: float = DT, sync: bool = False, battery_low: float = 0.3,
                  battery_full: float = 0.9, reset_speed: float = RESET_SPEED,
-                 frame_timeout: float = 1.0, dock_timeout: float = 600.0,
+                 frame_timeout: float = 1.0, connect_timeout: float = 2.0,
+                 dock_timeout: float = 600.0,
                  charge_timeout: float = 6 * 3600.0, log_every: float = 60.0,
                  on_close: Callable[[], None] | None = None) -> None:
         self.port = str(port)
@@ -154,6 +157,7 @@ class Create2:
                             f"({battery_low})")
         self.reset_speed = float(reset_speed)
         self.frame_timeout = float(frame_timeout)
+        self.connect_timeout = float(connect_timeout)
         self.dock_timeout = float(dock_timeout)
         self.charge_timeout = float(charge_timeout)
         self.log_every = float(log_every)
@@ -195,11 +199,11 @@ class Create2:
         self._write(oi.safe() if self.mode == "safe" else oi.full())
         time.sleep(0.02)
         self._write(oi.stream(STREAM_PACKETS))
-        if not self._wait_frame(0, timeout=max(2.0, self.frame_timeout)):
+        if not self._wait_frame(0, timeout=self.connect_timeout):
             self._shutdown()
             raise UserError(f"no sensor stream from a Create 2 on {self.port} within "
-                            f"{max(2.0, self.frame_timeout):g} s (is it switched on, the cable "
-                            f"in, the port right?)")
+                            f"{self.connect_timeout:g} s (is it switched on, the cable in, the "
+                            f"port right?)")
         self._base = (self._left_mm, self._right_mm)
         logger.info("Create 2 on %s: streaming %d packets, battery %.0f%%", self.port,
                     len(STREAM_PACKETS), 100 * self._battery(self._latest))
@@ -252,8 +256,11 @@ class Create2:
         with self._cond:
             while True:
                 latest = self._latest
+                # A robot out of Safe / Full mode ignores drive commands: any new frame is
+                # the answer then.
                 if self.frames > count and latest is not None and (
                         requested is None
+                        or latest["oi_mode"] not in (oi.OIMode.SAFE, oi.OIMode.FULL)
                         or (latest["requested_left_velocity"],
                             latest["requested_right_velocity"]) == requested):
                     return True
@@ -406,7 +413,10 @@ class Create2:
 
     def _fresh_state(self) -> RobotState:
         """A state read after now: in sync mode after a Drive Direct 0 0 (the stepped
-        simulator answers a command with a frame), else after the next frame."""
+        simulator answers a command with a frame), else after the next frame. Hazards
+        latched before it are forgotten: a reset judges the robot as it is now."""
+        with self._cond:
+            self._latched = {}
         if self.sync:
             self._drive(0, 0)
         else:
