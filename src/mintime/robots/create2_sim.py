@@ -352,41 +352,38 @@ def render_room(room: Room, camera: tuple[float, float, float], height: int,
     def row(h: np.ndarray | float) -> np.ndarray:
         return height / 2 - (np.asarray(h) - CAMERA_HEIGHT) * focal / depth
 
+    # Each pixel gets a class: 0 background (above the walls), 1 / 2 the floor's two checker
+    # tones, 3 the wall, 4 + k patch k; each class has a colour per column (a palette), and the
+    # image is one gather from it.
     rows = np.arange(height)[:, None] + 0.5
-    image = np.empty((height, width, 3), dtype=np.float64)
-    # Above the walls: a pale background.
-    image[:] = (205.0, 205.0, 212.0)
-    # The floor: a checker of 0.25 m squares, seen in perspective.
+    classes = np.zeros((height, width), dtype=np.intp)
     below = rows[:, 0] > height / 2
-    if below.any():
-        r = rows[below]
-        ground = CAMERA_HEIGHT * focal / (r - height / 2)          # (n, 1) depth on the axis
-        fx = cx + ground / np.cos(phi) * dx
-        fy = cy + ground / np.cos(phi) * dy
-        checker = (np.floor(fx / 0.25) + np.floor(fy / 0.25)) % 2
-        floor = np.where(checker[..., None] > 0, (120.0, 100.0, 82.0), (100.0, 84.0, 70.0))
-        image[below] = floor
+    if below.any():   # the floor: a checker of 0.25 m squares, seen in perspective
+        ground = CAMERA_HEIGHT * focal / (rows[below] - height / 2)   # (n, 1), on the axis
+        reach = ground / np.cos(phi)
+        checker = (np.floor((cx + reach * dx) / 0.25) + np.floor((cy + reach * dy) / 0.25)) % 2
+        classes[below] = 1 + checker.astype(np.intp)
+    top, bottom = row(room.wall_height), row(0.0)
+    classes[(rows >= top) & (rows < bottom)] = 3
+    palette = np.empty((4 + len(room.patches), width, 3), dtype=np.float64)
+    palette[0] = (205.0, 205.0, 212.0)
+    palette[1] = (100.0, 84.0, 70.0)
+    palette[2] = (120.0, 100.0, 82.0)
     # The walls: a tone per wall, darker with distance, a seam every 0.3 m.
     tones = np.array([(175.0, 165.0, 150.0), (160.0, 166.0, 172.0), (172.0, 168.0, 158.0),
                       (166.0, 160.0, 170.0)])
     shade = 1.0 / (1.0 + 0.35 * depth)
-    seam = (along / 0.3) % 1.0 < 0.04
-    wall_colour = tones[wall] * (0.55 + 0.6 * shade)[:, None]
-    wall_colour[seam] *= 0.8
-    top, bottom = row(room.wall_height), row(0.0)
-    on_wall = (rows >= top) & (rows < bottom)
-    image = np.where(on_wall[..., None], wall_colour[None], image)
-    for patch in room.patches:
-        index = WALLS.index(patch.wall)
-        columns = (wall == index) & (along >= patch.start) & (along <= patch.end)
-        if not columns.any():
-            continue
-        p_top, p_bottom = row(patch.top), row(patch.bottom)
-        inside = columns & (rows >= p_top) & (rows < p_bottom)
-        tint = (0.75 + 0.35 * shade)[:, None]
-        colour = np.asarray(patch.colour, dtype=np.float64)[None, :] * tint
-        image = np.where(inside[..., None], np.minimum(colour, 255.0)[None], image)
-    return np.clip(image, 0, 255).astype(np.uint8)
+    palette[3] = tones[wall] * (0.55 + 0.6 * shade)[:, None]
+    palette[3, (along / 0.3) % 1.0 < 0.04] *= 0.8
+    tint = (0.75 + 0.35 * shade)[:, None]
+    for k, patch in enumerate(room.patches):
+        columns = (wall == WALLS.index(patch.wall)) & (along >= patch.start) & (along <= patch.end)
+        palette[4 + k] = np.asarray(patch.colour, dtype=np.float64)[None, :] * tint
+        if columns.any():
+            inside = columns & (rows >= row(patch.top)) & (rows < row(patch.bottom))
+            classes[inside] = 4 + k
+    palette = np.clip(palette, 0, 255).astype(np.uint8)
+    return palette[classes, np.arange(width)[None, :]]
 
 
 def _wrap(angle: float) -> float:
