@@ -571,7 +571,7 @@ class BeanBag:
     the target box of ReLoD's Franka reacher (x 0.5..0.7, y -0.1..0.1 m)."""
 
     centre: tuple[float, float] = (0.6, 0.0)
-    axes: tuple[float, float] = (0.07, 0.05)
+    axes: tuple[float, float] = (0.06, 0.042)
     angle: float = 0.0
     area: tuple[tuple[float, float], tuple[float, float]] = ((0.5, 0.7), (-0.1, 0.1))
 
