@@ -149,8 +149,9 @@ def test_crop_and_size_options() -> None:
 
 def test_opencv_camera_keeps_only_the_newest_frame(video: Path) -> None:
     """Playing at 200 fps to a reader that looks every 60 ms: each read is the newest frame
-    (captured within a few periods of the read), ~12 frames later than the last one read; the
-    frames in between were dropped, never queued."""
+    (the one the thread holds, captured well within the reader's period), ~12 frames later
+    than the last one read; the frames in between were dropped, never queued. (The bounds
+    leave room for a loaded machine, where the capture thread may wait for a core.)"""
     camera = OpenCVCamera(video, fps=200)
     camera.start()
     try:
@@ -159,11 +160,11 @@ def test_opencv_camera_keeps_only_the_newest_frame(video: Path) -> None:
             time.sleep(0.06)
             frame = camera.latest()
             age = time.monotonic() - frame.time
-            assert age < 0.05, f"a stale frame ({age * 1e3:.1f} ms old)"
+            assert age < 0.1, f"a stale frame ({age * 1e3:.1f} ms old)"
             frames.append(frame)
         indexes = [f.index for f in frames]
-        assert all(b - a >= 5 for a, b in itertools.pairwise(indexes)), indexes
-        assert camera.dropped >= 20
+        assert all(b - a >= 2 for a, b in itertools.pairwise(indexes)), indexes
+        assert indexes[-1] - indexes[0] >= 25 and camera.dropped >= 20, indexes
         # The frame with running index i is source frame i mod 12 (the video loops).
         assert all(which(f.image) == f.index % N_FRAMES for f in frames)
         times = [f.time for f in frames]

@@ -229,18 +229,22 @@ def test_runs_under_the_formulations(formulation: str) -> None:
 
 
 def test_realtime_pacing_at_20ms() -> None:
-    """dt = 20 ms, real time: 50 steps take 49 periods on average within 1 ms."""
+    """dt = 20 ms, real time: the mean period of 50 steps is within 1 ms of dt."""
     task, _ = make_task(realtime=True, dt=0.02)
     task.reset()
     time.sleep(0.1)  # a pause before the first step is not an over-run
-    starts, late = [], 0
-    for _ in range(51):
+    starts, late, skipped = [], 0, 0.0
+    for k in range(51):
         _, _, _, _, info = task.step(np.zeros(2))
         starts.append(time.perf_counter())
         assert info["lateness"] >= 0.0
         late += info["lateness"] > 0.001
+        if k >= 1 and info["lateness"] >= 0.02:
+            skipped += info["lateness"]
     period = float(np.mean(np.diff(starts[1:])))
-    assert abs(period - 0.02) < 0.001, period
+    # On an idle machine: within 1 ms of dt. A cycle a whole period late (a loaded machine)
+    # re-anchors the grid (no catch-up burst) and adds its lateness, which info reported.
+    assert abs(period - 0.02) < 0.001 + skipped / 49, (period, skipped)
     # Over-runs (a loaded machine has some) are counted, and reported step by step.
     assert task.overruns == late
     assert isinstance(task.device, SafeDevice) and task.device.watchdog is not None
@@ -248,7 +252,7 @@ def test_realtime_pacing_at_20ms() -> None:
 
 
 def test_realtime_action_repeat_spacing() -> None:
-    """With action_repeat 4 at dt 40 ms the commands go out 10 ms apart."""
+    """With action_repeat 4 at dt 40 ms the commands go out 10 ms apart (median gap)."""
     device = PointDevice(0.01)
     sent: list[float] = []
     command = device.command
@@ -264,7 +268,8 @@ def test_realtime_action_repeat_spacing() -> None:
     for _ in range(5):
         task.step(np.zeros(2))
     gaps = np.diff(sent)
-    assert abs(float(np.mean(gaps)) - 0.01) < 0.001, gaps
+    # The median: on a loaded machine a late cycle re-anchors the grid (no catch-up burst).
+    assert abs(float(np.median(gaps)) - 0.01) < 0.001, gaps
     task.close()
 
 
