@@ -98,8 +98,12 @@ def test_eval_mode_acts_with_a_snapshot_and_learns_nothing(async_run, tmp_path):
 
 @pytest.mark.parametrize(("args", "message"), [
     (["--mode", "fast"], "unknown mode"),
-    (["--mode", "remote"], "not available yet"),
-    (["--mode", "remote-local"], "not available yet"),
+    (["--mode", "remote"], "needs --remote"),
+    (["--mode", "remote-local"], "needs --remote"),
+    (["--mode", "remote-local", "--remote", "localhost:5555"], "tcp://HOST:PORT"),
+    (["--mode", "remote-local", "--remote", "tcp://127.0.0.1:1"], "--token"),
+    (["--mode", "remote-local", "--remote", "tcp://127.0.0.1:1", "--token", "t",
+      "--on-learner-loss", "wait"], "on_learner_loss"),
     (["--mode", "eval"], "needs --policy"),
     (["--mode", "eval", "--policy", "/nonexistent/step_1.pt"], "no such snapshot"),
     (["--mode", "async", "--max-updates-per-step", "0"], "max_updates_per_step"),

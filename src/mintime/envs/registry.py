@@ -199,8 +199,14 @@ def split_options(env_id: str, formulation: str, options: dict[str, Any]
 
 
 def make_goal_env(env_id: str, seed: int | None = None, **env_options: Any) -> GoalEnv:
-    """The bare GoalEnv (no formulation): what `mintime env-server` serves."""
-    return get_spec(env_id).factory(seed=seed, **env_options)
+    """The bare GoalEnv (no formulation): what `mintime env-server` serves. Options not given
+    take the env's defaults; one it does not take is a ValueError."""
+    spec = get_spec(env_id)
+    unknown = sorted(set(env_options) - set(spec.options))
+    if unknown:
+        raise ValueError(f"{env_id} takes no option {unknown[0]!r}; accepted: "
+                         f"{', '.join(spec.options)}")
+    return spec.factory(seed=seed, **{**spec.options, **env_options})
 
 
 def _register_with_gymnasium() -> None:

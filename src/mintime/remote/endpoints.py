@@ -150,8 +150,7 @@ class LearnerEndpoint:
         self.hello: dict[str, np.ndarray] | None = None if hello is None else dict(hello)
         """The robot stream's hello (its run's config), once received (or given on resume)."""
         self._require_hello = require_hello
-        self.robot_done = False
-        """The robot said its run is over, and every transition it sent is here."""
+        self._robot_total: int | None = None  # transitions in the robot's finished run
         self._max = max_message_bytes
         self._peer_timeout = peer_timeout
         self._incarnation = os.urandom(8).hex()
@@ -202,6 +201,11 @@ class LearnerEndpoint:
         return self._persisted
 
     @property
+    def robot_done(self) -> bool:
+        """The robot said its run is over, and every transition it sent is here."""
+        return self._robot_total is not None and self._received >= self._robot_total
+
+    @property
     def stream(self) -> str | None:
         """The robot stream this learner takes transitions from (None until one is heard)."""
         return self._stream
@@ -249,8 +253,8 @@ class LearnerEndpoint:
                         batches.append(batch)
                 elif message.type == HELLO and self.hello is None:
                     self.hello = message.arrays  # (a repeat, after the ack was lost, is ignored)
-                elif message.type == PING and message.meta.get("done") is True:
-                    self.robot_done = message.seq == self._received
+                if message.type != TRANSITIONS and message.meta.get("done") is True:
+                    self._robot_total = message.seq  # (its pings' seq: transitions sent)
             except MessageError as e:
                 _count_rejection(self._rejections, peer, e)
                 continue

@@ -110,6 +110,7 @@ class RemoteLocalTrainer(RealtimeTrainer):
         # Tell the learner the run is over and wait until it has persisted everything.
         self.endpoint.finish()
         self.flushed = self.endpoint.flush(FLUSH_TIMEOUT, persisted=True)
+        self.endpoint.finish()  # once more, in case the learner was down at the first
         if not self.flushed:
             print(f"warning: the learner at {self.config.remote} has persisted "
                   f"{self.endpoint.transitions_persisted:,} of "
