@@ -13,6 +13,13 @@ Three `mintime train` runs, one after the other, each in a fresh process and run
    process's updates/s (from its first update to its last).
 3. `sync`: plain synchronous training (one update every 2 env steps between env steps), with
    the same network and batch: its updates/s.
+4. `remote-local`: `--mode remote-local --realtime` with a `mintime learner` process on
+   loopback (the issue's "same with the remote learner on loopback"); updates/s from the
+   learner's summary.
+5. `remote`: `--mode remote --realtime` against a `mintime env-server` process on loopback
+   (every reset and step a signed request and reply).
+
+`--runs 1,4` picks some of them.
 
 Every run has the paper's networks (Appendix A.1, [512, 512], batch 256) and a warm-up of 1,000
 steps, so that updates run for most of the budget. `--steps` smaller than 5,000 gives a quick
@@ -24,9 +31,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import socket
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
@@ -38,6 +47,29 @@ def run(args: list[str], run_dir: Path) -> dict[str, Any]:
     if done.returncode != 0:
         raise SystemExit(f"{' '.join(command)} failed:\n{done.stderr}")
     return json.loads((run_dir / "summary.json").read_text())
+
+
+def free_address() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp://127.0.0.1:{s.getsockname()[1]}"
+
+
+def with_server(server: list[str], args: list[str], run_dir: Path
+                ) -> tuple[dict[str, Any], subprocess.Popen]:
+    """A `mintime train` run next to a `mintime learner` / `env-server` process."""
+    process = subprocess.Popen([sys.executable, "-m", "mintime", *server, "--quiet"],
+                               stderr=subprocess.PIPE, text=True)
+    time.sleep(1.0)
+    try:
+        return run(args, run_dir), process
+    finally:
+        if server[0] == "env-server":
+            process.terminate()
+        try:
+            process.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            process.kill()
 
 
 def row(name: str, summary: dict[str, Any], dt: float | None) -> dict[str, Any]:
@@ -69,7 +101,9 @@ def main() -> None:
     parser.add_argument("--learner-threads", type=int, default=None)
     parser.add_argument("--warmup", type=int, default=1000)
     parser.add_argument("--json", type=Path, default=None)
+    parser.add_argument("--runs", default="1,2,3,4,5", help="which runs, e.g. 1,4")
     args = parser.parse_args()
+    runs = {int(r) for r in args.runs.split(",")}
 
     common = ["--env", args.env, "--steps", str(args.steps), "--warmup", str(args.warmup),
               "--threads", str(args.threads), "--checkpoint-every", str(10 * args.steps),
@@ -79,14 +113,35 @@ def main() -> None:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         base = Path(tmp)
-        summary = run([*common, *learner, "--mode", "async", "--realtime", "--dt",
-                       str(args.dt)], base / "async-rt")
-        rows.append(row(f"async, real time (dt {args.dt * 1e3:g} ms)", summary, args.dt))
-        summary = run([*common, *learner, "--mode", "async", "--realtime", "--dt",
-                       str(args.dt), "--max-updates-per-step", "1000"], base / "async-uncapped")
-        rows.append(row("async, real time, uncapped", summary, args.dt))
-        summary = run(common, base / "sync")
-        rows.append(row("sync (update every 2 env steps)", summary, None))
+        realtime = ["--realtime", "--dt", str(args.dt)]
+        if 1 in runs:
+            summary = run([*common, *learner, "--mode", "async", *realtime], base / "async-rt")
+            rows.append(row(f"async, real time (dt {args.dt * 1e3:g} ms)", summary, args.dt))
+        if 2 in runs:
+            summary = run([*common, *learner, "--mode", "async", *realtime,
+                           "--max-updates-per-step", "1000"], base / "async-uncapped")
+            rows.append(row("async, real time, uncapped", summary, args.dt))
+        if 3 in runs:
+            summary = run(common, base / "sync")
+            rows.append(row("sync (update every 2 env steps)", summary, None))
+        token = ["--token", "bench-token"]
+        if 4 in runs:
+            address = free_address()
+            summary, _ = with_server(
+                ["learner", "--listen", address, *token, "--run-dir", str(base / "learner")],
+                [*common, "--mode", "remote-local", "--remote", address, *token, *realtime],
+                base / "remote-local")
+            learned = json.loads((base / "learner" / "summary.json").read_text())
+            summary["learner_updates_per_second"] = learned["updates_per_second"]
+            summary["updates"] = learned["updates"]
+            rows.append(row("remote-local, learner on loopback", summary, args.dt))
+        if 5 in runs:
+            address = free_address()
+            summary, _ = with_server(
+                ["env-server", "--listen", address, *token],
+                [*common, *learner, "--mode", "remote", "--remote", address, *token, *realtime],
+                base / "remote")
+            rows.append(row("remote, env server on loopback", summary, args.dt))
 
     print(f"{args.env}, {args.steps:,} steps, networks [512, 512], batch 256")
     header = f"{'run':<36} {'cycles':>7} {'updates':>8} {'updates/s':>10}"
@@ -100,9 +155,11 @@ def main() -> None:
         print(line)
     print("updates/s: async, from the learner's first update to its last; sync, updates / "
           "wall time of the run (warm-up included)")
-    target = rows[0]
-    print(f"target (p99 within 2 ms of dt, <= 0.1% over-runs): "
-          f"{'met' if target['p99_within_2ms'] and target['overruns_at_most_0.1%'] else 'NOT met'}")
+    for target in rows:
+        if "p99_within_2ms" in target:
+            met = target["p99_within_2ms"] and target["overruns_at_most_0.1%"]
+            print(f"target (p99 within 2 ms of dt, <= 0.1% over-runs), {target['run']}: "
+                  f"{'met' if met else 'NOT met'}")
     if args.json:
         args.json.write_text(json.dumps(rows, indent=2) + "\n")
 
