@@ -30,9 +30,11 @@ paper's set-ups, Sec. 6; choices of ours are marked as such):
   red bean bag (an ellipse on the table) placed at random each episode. The joint-velocity
   controller (``IntegratedVelocity``) tracks its command exactly; a joint past the Panda's
   hardware limits makes a reflex (``robot_mode`` kReflex, ``current_errors`` set).
-- `SimulatedVector`: a differential drive (track 48 mm) in a walled square arena with the
-  charger symbol (a blue square, our choice) on one wall at the camera's height; the camera
-  looks straight ahead.
+- `SimulatedVector`: a differential drive (track 48 mm) in a walled 0.4 m square arena with
+  the charger symbol (a 10 cm blue square on a white border, our choice) on one wall; the
+  camera (90 degrees wide, 3 cm above the floor) looks straight ahead. The arena's size and the
+  symbol's were chosen so that a random policy hits the goal about as often as Table 2 says the
+  real one did (docs/robots/vector.md).
 
 Test hooks (not SDK methods): ``SimulatedUR5.triggerProtectiveStop`` is the SDK's own name;
 ``SimulatedPanda.inject_reflex()``; ``SimulatedVector.inject(cliff=..., picked_up=...,
@@ -798,12 +800,14 @@ VECTOR_HFOV = math.radians(90.0)
 @dataclass
 class ChargerScene:
     """The arena: a square of half-side `half` metres with walls, the charger symbol (a blue
-    square of side `side` m, our choice of pattern) on the wall x = +half, centred at y = 0 and
-    at the camera's height. Vector starts facing it from `start` metres away."""
+    square of side `side` m with a white border, our choice of pattern) on the wall x = +half,
+    centred at y = 0, its centre `height` m above the floor. Vector starts facing it from
+    `start` metres away."""
 
-    half: float = 0.4
-    side: float = 0.07
-    start: float = 0.25
+    half: float = 0.2
+    side: float = 0.1
+    height: float = 0.07
+    start: float = 0.2
 
 
 #: The Vector scene's colours: floor, wall, skirting, the symbol's white border, the symbol.
@@ -884,13 +888,14 @@ class SimulatedVector(_Recorder):
         ty = np.where(np.isfinite(ty) & (ty > 0), ty, np.inf)
         t_wall = np.minimum(tx, ty)
         wall = t_wall < tf
-        z = t_wall * dz  # the height of the wall point above the camera
+        z = t_wall * dz  # the wall point's height above the camera
+        above = self.scene.height - VECTOR_CAMERA_HEIGHT
         on_x = wall & (tx <= ty) & (dx > 0)
         y_hit = self.y + tx * dy
         r = self.scene.side / 2
         labels = np.where(wall, np.where(z < 0.012 - VECTOR_CAMERA_HEIGHT, 2, 1), 0)
-        border = on_x & (np.abs(y_hit) <= r * 1.3) & (np.abs(z) <= r * 1.3)
-        symbol = on_x & (np.abs(y_hit) <= r) & (np.abs(z) <= r)
+        border = on_x & (np.abs(y_hit) <= r * 1.3) & (np.abs(z - above) <= r * 1.3)
+        symbol = on_x & (np.abs(y_hit) <= r) & (np.abs(z - above) <= r)
         labels = np.where(border, 3, labels)
         labels = np.where(symbol, 4, labels)
         out = _paint(labels, VECTOR_PALETTE, self.camera.size)

@@ -1,0 +1,336 @@
+"""Vector-ChargerDetector (Sec. 6, Table 2): an Anki Vector drives until the charger symbol is
+centred in its camera image and covers about 25% of it.
+
+The task (`make(**options) -> RobotTask`):
+
+- **SDK**: wirepod-vector-sdk (``anki_vector``, the maintained fork of Anki's SDK for robots on
+  wire-pod), over WiFi (gRPC). ``anki_vector.Robot(serial)``, ``connect()`` /
+  ``disconnect()``; wheel speeds by ``motors.set_wheel_motors(left, right)`` in mm/s; the reset
+  by ``behavior.drive_straight`` and ``behavior.turn_in_place``; frames from
+  ``camera.init_camera_feed()`` / ``camera.latest_image`` (a PIL image in ``raw_image``, 640 x
+  360 from the robot); safety from ``status.is_cliff_detected`` / ``is_picked_up``.
+- **Control**: left and right wheel speeds every 100 ms (Sec. 6), each in +-150 mm/s (our
+  choice, below Vector's top speed of about 200 mm/s), an acceleration limit of 750 mm/s^2
+  (our choice: a full reversal in 4 cycles).
+- **Observation**: the camera (``camera="robot"``, the default: Vector's own camera), and as
+  proprioception the odometry pose relative to the pose at the last reset, (x, y) m and
+  heading rad, with its rate from the wheel speeds (vx, vy m/s, yaw rate rad/s).
+- **Goal** (`ChargerGoalTest`): the symbol's colour (a blue square on a white border, our
+  choice of a simple distinctive pattern; print it and stick it on the charger or the wall
+  behind it) covers >= `goal_fraction` (25%, `VECTOR_CHARGER_DETECTOR_FRACTION`) and the
+  mask's centroid is within `centre_tolerance` (0.25 of the half-width) of the image's
+  vertical centre line. ``goal_distance = 1 - a3_reward / 4`` (A.3's image reward of the mask).
+  Time limit 300 steps (30 s, Table 2).
+- **Reset**: "Vector first moves backwards and reorients itself in a random direction"
+  (Sec. 6): drive_straight -`backoff` mm (default 100, our choice) at 50 mm/s, then
+  turn_in_place by an angle uniform in [-180, 180) degrees. Drives off the charger first if it
+  is on it.
+- **Safety**: a cliff or being picked up makes `unsafe` fire (`RobotTask.step` stops the
+  wheels and raises `RobotSafetyStop`).
+
+``robot="sim"`` (the default) gives the driver `SimulatedVector`'s anki_vector stand-in
+(`mintime.robots.sim_devices`): the same `VectorDevice` and `VectorCamera` code runs. Any other
+value is the robot's serial number ("" for the SDK's default robot); anki_vector is imported
+then (``pip install mintime[vector]``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import time
+import types
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from mintime.envs.image_goals import (
+    VECTOR_CHARGER_DETECTOR_FRACTION,
+    ColourRange,
+    MaskGoal,
+    a3_reward,
+    check_fraction,
+)
+from mintime.errors import UserError
+from mintime.robots.camera import CameraTimeout, Frame, make_camera
+from mintime.robots.device import RobotState, check_velocity
+from mintime.robots.safety import WATCHDOG_CYCLES, SafeDevice, SafetyLimits
+from mintime.robots.sim_devices import VECTOR_TRACK, SimulatedVector
+from mintime.robots.task import RobotTask
+from mintime.values import integer, number
+
+#: Table 2: 300 steps (30 s at 10 Hz).
+TIME_LIMIT = 300
+#: Sec. 6: "velocity commands to the wheels of the robot every 100ms".
+DT = 0.1
+#: Our choices (see the module docstring): mm/s, mm/s^2.
+SPEED_MAX = 150.0
+ACCELERATION = 750.0
+#: The reset: back off this far (mm) at this speed (mm/s), then turn at random.
+BACKOFF = 100.0
+BACKOFF_SPEED = 50.0
+TURN_SPEED_DEG = 100.0
+#: The charger symbol's colour: saturated blue (OpenCV HSV: hue 100..130 = 200..260 degrees).
+SYMBOL_HSV = ColourRange((100, 150, 70), (130, 255, 255), space="hsv")
+#: The symbol counts as centred when its centroid is within this share of the half-width.
+CENTRE_TOLERANCE = 0.25
+
+OPTIONS: dict[str, Any] = {
+    "robot": "sim",             # "sim" or the Vector's serial number ("" for the default)
+    "camera": "robot",          # "robot": Vector's own camera (or an OpenCV source)
+    "image_size": (90, 160),    # Vector's 640 x 360 frames, scaled down by 4
+    "crop": None,
+    "frame_stack": 3,
+    "goal_fraction": VECTOR_CHARGER_DETECTOR_FRACTION,
+    "centre_tolerance": CENTRE_TOLERANCE,
+    "dt": DT,
+    "action_repeat": 1,
+    "realtime": True,
+    "previous_action": True,
+    "speed_max": SPEED_MAX,
+    "acceleration": ACCELERATION,
+    "backoff": BACKOFF,
+    "seed": None,
+}
+
+SdkFactory = Callable[[str], Any]
+
+
+def _connect_sdk(serial: str) -> types.SimpleNamespace:
+    """An anki_vector.Robot connected to the Vector with `serial` ("" for the SDK's default),
+    and anki_vector.util (imported here, lazily). A UserError when the SDK is missing or the
+    robot cannot be reached."""
+    try:
+        import anki_vector
+        import anki_vector.util
+    except ImportError:
+        raise UserError("the Vector driver needs wirepod-vector-sdk: pip install "
+                        "mintime[vector]") from None
+    try:
+        robot = anki_vector.Robot(serial=serial or None, default_logging=False)
+        robot.connect()
+    except Exception as error:  # the SDK raises its own VectorException family, and OSErrors
+        first = str(error).splitlines()[0] if str(error) else type(error).__name__
+        raise UserError(f"cannot reach the Vector {serial or '(default)'}: {first}") from None
+    return types.SimpleNamespace(robot=robot, util=anki_vector.util)
+
+
+def simulated_sdk(world: SimulatedVector) -> SdkFactory:
+    """A `_connect_sdk` stand-in over a simulated Vector."""
+    def connect(serial: str) -> types.SimpleNamespace:
+        sdk = world.sdk()
+        robot = sdk.Robot(serial)
+        robot.connect()
+        return types.SimpleNamespace(robot=robot, util=sdk.util)
+    return connect
+
+
+class VectorDevice:
+    """The Vector over anki_vector: left and right wheel speeds (mm/s)."""
+
+    name = "vector"
+
+    def __init__(self, serial: str = "sim", *, connect_sdk: SdkFactory | None = None,
+                 speed_max: float = SPEED_MAX, backoff: float = BACKOFF) -> None:
+        self.serial = str(serial)
+        self._connect_sdk = connect_sdk or _connect_sdk
+        self.speed_max = number("speed_max", speed_max)
+        self.backoff = number("backoff", backoff, positive=False)
+        self.action_low = -self.speed_max * np.ones(2)
+        self.action_high = self.speed_max * np.ones(2)
+        self.robot: Any = None
+        self.util: Any = None
+        self._origin = (0.0, 0.0, 0.0)
+        self._closed = False
+
+    def connect(self) -> None:
+        if self.robot is not None:
+            return
+        sdk = self._connect_sdk(self.serial)
+        self.robot, self.util = sdk.robot, sdk.util
+        self._closed = False
+        # Head level (the camera looks straight ahead), lift down, off the charger.
+        self.robot.behavior.set_head_angle(self.util.degrees(0.0))
+        self.robot.behavior.set_lift_height(0.0)
+        if self.robot.status.is_on_charger:
+            self.robot.behavior.drive_off_charger()
+        self._origin = self._pose()
+
+    def _pose(self) -> tuple[float, float, float]:
+        pose = self.robot.pose
+        return (pose.position.x / 1000.0, pose.position.y / 1000.0,
+                float(pose.rotation.angle_z.radians))
+
+    def read(self) -> RobotState:
+        x, y, heading = self._pose()
+        x0, y0, h0 = self._origin
+        c, s = math.cos(h0), math.sin(h0)
+        dx, dy = x - x0, y - y0
+        rel = np.array([c * dx + s * dy, -s * dx + c * dy,
+                        (heading - h0 + math.pi) % (2 * math.pi) - math.pi])
+        left = float(self.robot.left_wheel_speed_mmps)
+        right = float(self.robot.right_wheel_speed_mmps)
+        v = (left + right) / 2000.0
+        w = (right - left) / 1000.0 / VECTOR_TRACK
+        velocity = np.array([v * math.cos(rel[2]), v * math.sin(rel[2]), w])
+        status = self.robot.status
+        flags = {"cliff": bool(status.is_cliff_detected), "picked_up": bool(status.is_picked_up),
+                 "on_charger": bool(status.is_on_charger), "wheels_mmps": (left, right)}
+        return RobotState(rel, velocity, time.monotonic(), flags)
+
+    def command(self, velocity: np.ndarray) -> None:
+        v = check_velocity(self, velocity)
+        self.robot.motors.set_wheel_motors(float(v[0]), float(v[1]))
+
+    def stop(self) -> None:
+        if self.robot is None:
+            return
+        with contextlib.suppress(Exception):  # the SDK's errors are its own; stop is best effort
+            self.robot.motors.set_wheel_motors(0.0, 0.0)
+
+    def reset(self, rng: np.random.Generator) -> None:
+        """Back off `backoff` mm, turn to a random heading (blocking); ends stopped."""
+        self.stop()
+        if self.robot.status.is_on_charger:
+            self.robot.behavior.drive_off_charger()
+        u = self.util
+        if self.backoff > 0:
+            self.robot.behavior.drive_straight(u.distance_mm(-self.backoff),
+                                               u.speed_mmps(BACKOFF_SPEED),
+                                               should_play_anim=False)
+        angle = float(rng.uniform(-180.0, 180.0))
+        self.robot.behavior.turn_in_place(u.degrees(angle), speed=u.degrees(TURN_SPEED_DEG))
+        self.stop()
+        self._origin = self._pose()
+
+    def unsafe(self, state: RobotState) -> str | None:
+        if state.flags.get("cliff"):
+            return "cliff detected"
+        if state.flags.get("picked_up"):
+            return "picked up"
+        return None
+
+    def close(self) -> None:
+        if self._closed or self.robot is None:
+            self._closed = True
+            return
+        self._closed = True
+        self.stop()
+        with contextlib.suppress(Exception):
+            self.robot.camera.close_camera_feed()
+        with contextlib.suppress(Exception):
+            self.robot.disconnect()
+
+
+class VectorCamera:
+    """Vector's own camera as a `Camera`: ``camera.latest_image`` of a connected
+    `VectorDevice`, converted to RGB and resized to `size` (H, W) when it differs. With
+    `after`, waits for a frame (a new ``image_id``) first seen after that instant."""
+
+    def __init__(self, device: VectorDevice, size: tuple[int, int] | None = None) -> None:
+        self.device = device
+        self.size = size
+        self.name = "vector camera"
+        self._index = 0
+        self._seen: tuple[int, float] | None = None  # (image_id, when first seen)
+
+    def start(self) -> None:
+        if self.device.robot is None:
+            self.device.connect()
+        self.device.robot.camera.init_camera_feed()
+
+    def latest(self, after: float | None = None, timeout: float = 1.0) -> Frame:
+        deadline = time.monotonic() + timeout
+        while True:
+            image = self.device.robot.camera.latest_image
+            now = time.monotonic()
+            if self._seen is None or image.image_id != self._seen[0]:
+                self._seen = (image.image_id, now)
+            if after is None or self._seen[1] > after:
+                break
+            if now >= deadline:
+                raise CameraTimeout(f"{self.name}: no frame after {after:.3f} within "
+                                    f"{timeout} s")
+            time.sleep(0.005)
+        pil = image.raw_image
+        if self.size is not None and (pil.height, pil.width) != tuple(self.size):
+            pil = pil.resize((self.size[1], self.size[0]))
+        rgb = np.asarray(pil.convert("RGB"), dtype=np.uint8)
+        frame = Frame(rgb, self._seen[1], self._index)
+        self._index += 1
+        return frame
+
+    def close(self) -> None:
+        if self.device.robot is not None:
+            with contextlib.suppress(Exception):
+                self.device.robot.camera.close_camera_feed()
+
+
+class ChargerGoalTest:
+    """``goal(frame)``: the symbol's colour covers >= `fraction` of the frame and its centroid
+    is within `centre_tolerance` of the vertical centre line (-1 left edge .. 1 right edge).
+    Returns ``(reached, 1 - a3_reward / 4, {"mask_fraction", "image_reward",
+    "centre_offset"})``."""
+
+    def __init__(self, colour: ColourRange, fraction: float,
+                 centre_tolerance: float = CENTRE_TOLERANCE) -> None:
+        self.goal = MaskGoal(colour, fraction)
+        self.centre_tolerance = number("centre_tolerance", centre_tolerance)
+
+    @property
+    def fraction(self) -> float:
+        return self.goal.fraction
+
+    @fraction.setter
+    def fraction(self, value: float) -> None:
+        self.goal.fraction = check_fraction(value)
+
+    def __call__(self, image: np.ndarray) -> tuple[bool, float, dict[str, float]]:
+        mask = self.goal.colour.mask(image)
+        coverage = float(mask.mean())
+        reward = float(a3_reward(mask))
+        width = mask.shape[1]
+        if coverage > 0:
+            columns = np.nonzero(mask)[1]
+            offset = float((columns.mean() + 0.5) / width * 2.0 - 1.0)
+        else:
+            offset = 1.0
+        reached = coverage >= self.fraction and abs(offset) <= self.centre_tolerance
+        return reached, 1.0 - reward / 4.0, {"mask_fraction": coverage, "image_reward": reward,
+                                             "centre_offset": offset}
+
+
+def make(**options: Any) -> RobotTask:
+    """Vector-ChargerDetector as a RobotTask (options: `OPTIONS`; an unknown one is a
+    UserError)."""
+    unknown = sorted(set(options) - set(OPTIONS))
+    if unknown:
+        raise UserError(f"vector-charger-detector takes no option {unknown[0]!r}; options: "
+                        f"{', '.join(OPTIONS)}")
+    o = {**OPTIONS, **options}
+    dt = number("dt", o["dt"])
+    repeat = integer("action_repeat", o["action_repeat"], 1)
+    cycle = dt / repeat
+    realtime = bool(o["realtime"])
+    sim = str(o["robot"]).strip() == "sim"
+    from mintime.envs.visual import image_size_option
+
+    size = image_size_option(o["image_size"])
+    world = SimulatedVector(cycle=cycle, image_size=size) if sim else None
+    device = VectorDevice(str(o["robot"]).strip(),
+                          connect_sdk=simulated_sdk(world) if world is not None else None,
+                          speed_max=o["speed_max"], backoff=o["backoff"])
+    limits = SafetyLimits(device.speed_max, number("acceleration", o["acceleration"]), cycle)
+    safe = SafeDevice(device, limits, dt=cycle,
+                      watchdog_cycles=WATCHDOG_CYCLES if realtime else 0)
+    robot_camera = VectorCamera(device, size)
+    if o["camera"] == "robot" and o["crop"] is not None:
+        raise UserError("crop is for OpenCV cameras; Vector's own camera is used whole")
+    camera = make_camera(o["camera"], size, o["crop"], robot=robot_camera)
+    goal = ChargerGoalTest(SYMBOL_HSV, o["goal_fraction"], o["centre_tolerance"])
+    # The camera needs the connection: RobotTask connects the device before it starts it.
+    return RobotTask(safe, camera, goal, dt=dt, image_size=size,
+                     frame_stack=o["frame_stack"], action_repeat=repeat, realtime=realtime,
+                     target=None, previous_action=bool(o["previous_action"]),
+                     seed=o["seed"])
