@@ -112,8 +112,12 @@ class RealtimeTrainer(Trainer):
     def __init__(self, config: TrainConfig, run: Any, quiet: bool = False,
                  token: str | None = None) -> None:
         super().__init__(config, run, quiet, token)
-        self.rate = Rate(config.dt) if config.realtime else None
-        self.timing = TimingStats(config.dt if config.realtime else None)
+        # A robot task with realtime on paces its own command cycles (its dt, its action
+        # repeat): the loop then only measures them, never waits a second time.
+        self.task_paced = bool(getattr(self.env.unwrapped, "paces_itself", False))
+        clock = config.realtime and not self.task_paced
+        self.rate = Rate(config.dt) if clock else None
+        self.timing = TimingStats(config.dt if clock else None)
         self._cycles = 0
         self._last_overrun_report = -math.inf
 
@@ -148,6 +152,8 @@ class RealtimeTrainer(Trainer):
         out["realtime"] = self.config.realtime
         out["action_repeat"] = self.config.action_repeat
         out["timing"] = self.timing.summary()  # this session: since the start or the resume
+        if self.task_paced:  # the task's own clock counted its late command cycles
+            out["timing"]["task_overruns"] = int(self.env.unwrapped.overruns)
         return out
 
     # -- one control cycle ------------------------------------------------------------------

@@ -34,6 +34,10 @@ def _envs_command(args: argparse.Namespace) -> int:
             }
             extra = "".join(f"; {f}: {v!r}" for f, v in per_formulation.items())
             print(f"  {'':<{width}}    {name} = {default!r}{extra}")
+        if spec.formulation_options:
+            task = "; ".join(f"{f}: " + ", ".join(f"{k}={v!r}" for k, v in o.items())
+                             for f, o in spec.formulation_options.items())
+            print(f"  {'':<{width}}    task defaults: {task}")
     print("\nFormulations (Table 1 of the paper):")
     for name, cls in FORMULATIONS.items():
         options = ", ".join(f"{k}={v!r}" for k, v in cls.options.items())
@@ -127,12 +131,18 @@ def _print_summary(run_dir: Path) -> None:
     if timing and timing["cycles"]:
         ms = {k: None if timing[k] is None else timing[k] * 1e3 for k in
               ("cycle_time_p50", "cycle_time_p99", "cycle_time_max", "latency_p99")}
-        dt = f"dt {timing['dt'] * 1e3:g} ms" if timing["dt"] else "no clock"
+        dt = (f"dt {timing['dt'] * 1e3:g} ms" if timing["dt"] else
+              "the task's clock" if "task_overruns" in timing else "no clock")
         print(f"  {'cycle time (ms)':<18} p50 {show(ms['cycle_time_p50'])}  p99 "
               f"{show(ms['cycle_time_p99'])}  max {show(ms['cycle_time_max'])}  ({dt})")
-        print(f"  {'over-runs':<18} {timing['overruns']:,} of {timing['cycles']:,} cycles "
-              f"(> {timing['overrun_tolerance'] * 1e3:g} ms late); latency p99 "
-              f"{show(ms['latency_p99'])} ms")
+        if "task_overruns" in timing:  # a robot task kept the clock
+            print(f"  {'over-runs':<18} {timing['task_overruns']:,} of the task's command "
+                  f"cycles (> 1 ms late, the task's clock); latency p99 "
+                  f"{show(ms['latency_p99'])} ms")
+        else:
+            print(f"  {'over-runs':<18} {timing['overruns']:,} of {timing['cycles']:,} cycles "
+                  f"(> {timing['overrun_tolerance'] * 1e3:g} ms late); latency p99 "
+                  f"{show(ms['latency_p99'])} ms")
     if summary.get("learner_updates_per_second") is not None:
         print(f"  {'learner updates/s':<18} {show(summary['learner_updates_per_second'])}")
     if "transitions_sent" in summary:

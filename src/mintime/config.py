@@ -43,10 +43,12 @@ class TrainConfig(SACConfig):
     env: str = "reacher-easy"
     formulation: str = "min-time"
     #: Steps per sub-episode, or "auto": run the initial-policy target-hit diagnostic first
-    #: (Sec. 5) and use the time limit it recommends (`mintime hits`).
-    time_limit: int | str = 1000
+    #: (Sec. 5) and use the time limit it recommends (`mintime hits`). None: the task's
+    #: default (the paper's for a robot task, else 1000), written into config.yaml.
+    time_limit: int | str | None = None
     reset_penalty: int = 20
-    episode_length: int = 1000
+    #: Guiding / contact episodes; None: the task's default (1000, a robot task's 150...).
+    episode_length: int | None = None
     #: Env options (`--env-kwargs velocity_tolerance:None target_size:0.05`).
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     seed: int = 0
@@ -105,6 +107,15 @@ class TrainConfig(SACConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if self.time_limit is None or self.episode_length is None:
+            from mintime.envs.registry import formulation_defaults
+
+            defaults = {**formulation_defaults(self.env, "min-time"),
+                        **formulation_defaults(self.env, "guiding")}
+            if self.time_limit is None:
+                self.time_limit = defaults.get("time_limit", 1000)
+            if self.episode_length is None:
+                self.episode_length = defaults.get("episode_length", 1000)
         for name in ("steps", "batch_size", "buffer_size", "update_every", "save_every",
                      "checkpoint_every", "log_every"):
             if getattr(self, name) <= 0:

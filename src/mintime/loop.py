@@ -47,6 +47,8 @@ METRIC_COLUMNS = ("step", "env_steps", "updates", "episodes", *METRIC_KEYS,
                   "goal_parameter")
 #: Episodes in the "recent" window of the progress bar, metrics and the summary.
 RECENT_EPISODES = 20
+#: Exit status of a run a robot's safety stop ended (the checkpoint before it is kept).
+SAFETY_STOP_STATUS = 4
 
 
 def make_learner(config: TrainConfig, env: Any, seed: dict[str, int], device: torch.device
@@ -189,14 +191,25 @@ class Trainer:
 
     # -- the loop ---------------------------------------------------------------------------
     def train(self, resume_state: dict[str, Any] | None = None, resuming: bool = False) -> int:
-        """Run to the step budget (or a stop signal). Returns the process exit status."""
+        """Run to the step budget (or a stop signal). Returns the process exit status.
+
+        The env is closed at the end, however the run ends (a robot's driver stops it)."""
+        try:
+            return self._train(resume_state, resuming)
+        finally:
+            self.env.close()
+
+    def _train(self, resume_state: dict[str, Any] | None, resuming: bool) -> int:
+        from mintime.robots.device import RobotSafetyStop
+
         if resume_state is not None:
             self._restore(resume_state)
             self._open_logs(resume_state["logs"])
             if getattr(self.env.unwrapped, "needs_reset", False):
-                # A robot (or a remote env) is where it is, not where the checkpoint was.
+                # A robot (or a remote env) is where it is, not where the checkpoint was:
+                # reset it, keeping the restored goal.
                 self._apply_curriculum()
-                self.obs, _ = self.env.reset()
+                self.obs, _ = self.env.reset(options={"keep_goal": True})
         else:  # a new run, or one resumed before its first checkpoint: from step 0
             self._open_logs({} if resuming else None)
             self._apply_curriculum()
@@ -209,9 +222,14 @@ class Trainer:
         self._wall_start = time.perf_counter() - c.wall_time
         progress = ProgressBar(config.steps, c.step, self.quiet)
         previous_handlers = self._install_signal_handlers()
+        safety_stop: RobotSafetyStop | None = None
         try:
             while c.step < config.steps and self._stop_signal is None:
-                self._iteration()
+                try:
+                    self._iteration()
+                except RobotSafetyStop as stop:  # the robot is stopped: save and end
+                    safety_stop = stop
+                    break
                 if c.step >= due["log"]:
                     self._log_metrics()
                     due["log"] = (c.step // every["log"] + 1) * every["log"]
@@ -231,6 +249,13 @@ class Trainer:
             progress.close()
             self._restore_signal_handlers(previous_handlers)
         c.wall_time = time.perf_counter() - self._wall_start
+        if safety_stop is not None:
+            self._checkpoint()
+            self._close_logs()
+            print(f"mintime train: {safety_stop} at step {c.step:,}; checkpoint saved. Once "
+                  f"the robot is safe, continue with: mintime train --resume {self.run.path}",
+                  file=sys.stderr)
+            return SAFETY_STOP_STATUS
         if self._stop_signal is not None:
             self._checkpoint()
             self._close_logs()

@@ -30,6 +30,9 @@ class EnvSpec:
     options: dict[str, Any] = field(default_factory=dict)
     #: Per formulation, defaults that differ from `options`.
     formulation_defaults: dict[str, dict[str, Any]] = field(default_factory=dict)
+    #: Per formulation, the formulation's option defaults for this task (e.g. the paper's
+    #: time limit of a robot task); the formulation's own defaults otherwise.
+    formulation_options: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     def defaults_for(self, formulation: str) -> dict[str, Any]:
         return {**self.options, **self.formulation_defaults.get(formulation, {})}
@@ -69,6 +72,31 @@ def _sim_visual_reacher(**kwargs: Any) -> GoalEnv:
     from mintime.envs.sim_visual_reacher import SimVisualReacherEnv
 
     return SimVisualReacherEnv(**kwargs)
+
+
+def _robot(module: str) -> Callable[..., GoalEnv]:
+    def build(**kwargs: Any) -> GoalEnv:
+        import importlib
+
+        return importlib.import_module(f"mintime.robots.{module}").make(**kwargs)
+
+    return build
+
+
+def _robot_spec(env_id: str, gym_id: str, module: str, description: str) -> EnvSpec:
+    """A robot task of Sec. 6 (`mintime.robots.MODULE`): its options, the paper's time limit
+    for min-time and, where the paper has one (UR5, Franka), its guiding version's settings."""
+    import importlib
+
+    robot = importlib.import_module(f"mintime.robots.{module}")
+    options = {k: v for k, v in robot.OPTIONS.items() if k != "seed"}
+    guiding = dict(getattr(robot, "GUIDING_OPTIONS", {}))
+    episode_length = guiding.pop("episode_length", robot.TIME_LIMIT)
+    per_formulation = {"min-time": {"time_limit": robot.TIME_LIMIT},
+                       "guiding": {"episode_length": episode_length},
+                       "contact": {"episode_length": episode_length}}
+    return EnvSpec(env_id, gym_id, description, _robot(module), options,
+                   {"guiding": guiding, "contact": guiding} if guiding else {}, per_formulation)
 
 
 def _dot_reacher(**kwargs: Any) -> GoalEnv:
@@ -140,8 +168,27 @@ ENVS: dict[str, EnvSpec] = {
             {"image_size": (90, 120), "frame_stack": 3, "goal_fraction": 0.1,
              "target_size": 0.03, "previous_action": True, "render_mode": None},
         ),
+        # The paper's robot tasks (Sec. 6, Table 2; mintime.robots). robot:sim (the default)
+        # drives a simulated device behind the robot's SDK; robot:ADDRESS the real one.
+        _robot_spec("ur5-visual-reacher", "mintime/UR5VisualReacher-v0", "ur5",
+                    "UR5 speedj over RTDE, wrist camera, red target on a monitor (>= 1.5%)"),
+        _robot_spec("franka-visual-reacher", "mintime/FrankaVisualReacher-v0", "franka",
+                    "Franka Panda joint velocities, wrist camera, bean bag (> 12%), safety box"),
+        _robot_spec("create-reacher", "mintime/CreateReacher-v0", "create2",
+                    "iRobot Create 2 over its serial Open Interface, green target (>= 20%)"),
+        _robot_spec("vector-charger-detector", "mintime/VectorChargerDetector-v0", "vector",
+                    "Anki Vector wheel speeds, its camera, the charger symbol centred (~25%)"),
     ]
 }
+
+
+def formulation_defaults(env_id: str, formulation: str) -> dict[str, Any]:
+    """The formulation's option defaults for `env_id` (the paper's time limit of a robot
+    task, ...); {} for an unknown env or formulation (reported where the task is built)."""
+    spec = ENVS.get(env_id)
+    if spec is None or formulation not in FORMULATIONS:
+        return {}
+    return {**FORMULATIONS[formulation].options, **spec.formulation_options.get(formulation, {})}
 
 
 def get_spec(env_id: str) -> EnvSpec:
@@ -183,7 +230,8 @@ def split_options(env_id: str, formulation: str, options: dict[str, Any]
     in; a ValueError naming the accepted options for one that is neither."""
     spec = get_spec(env_id)
     env_options = spec.defaults_for(formulation)
-    formulation_options = dict(get_formulation(formulation).options)
+    formulation_options = {**get_formulation(formulation).options,
+                           **spec.formulation_options.get(formulation, {})}
     for key, value in options.items():
         if key in formulation_options:
             formulation_options[key] = value

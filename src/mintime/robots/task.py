@@ -237,6 +237,11 @@ class RobotTask(GoalEnv):
 
     # -- gymnasium API ---------------------------------------------------------------------------
     @property
+    def paces_itself(self) -> bool:
+        """Whether `step` keeps its own real-time clock (a training loop adds none)."""
+        return self.rate is not None
+
+    @property
     def overruns(self) -> int:
         """Command cycles that started more than 1 ms late (real time only)."""
         return self.rate.overruns if self.rate is not None else 0
