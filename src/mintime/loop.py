@@ -165,7 +165,8 @@ class Trainer:
     def _restore(self, state: dict[str, Any]) -> None:
         self.counters = Counters(**state["counters"])
         self.agent.load_state_dict(state["agent"])
-        self.buffer.load_state_dict(state["buffer"])
+        if self.keeps_buffer:  # (else the buffer is the learner's: it restores its own)
+            self.buffer.load_state_dict(state["buffer"])
         self.env.set_state(state["env"])
         self.obs = state["obs"]
         self.recent.extend(state["recent"])
