@@ -222,6 +222,10 @@ def test_unreachable_port_is_a_one_line_user_error(tmp_path):
         make(robot="sim", wheel_speed=3)
     with pytest.raises(UserError, match="max_speed"):
         make(robot="sim", max_speed=900)
+    with pytest.raises(UserError, match="room"):
+        make(robot="sim", room=0.5)
+    with pytest.raises(UserError, match="camera 'sim' needs"):
+        make(robot=str(tmp_path / "ttyUSB9"))
 
 
 def test_close_stops_pauses_and_closes_the_interface(sim):

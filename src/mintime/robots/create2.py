@@ -107,6 +107,7 @@ OPTIONS: dict[str, Any] = {
     "mode": "safe",             # the OI mode to drive in: "safe" or "full" (no reflexes)
     "battery_low": 0.3,         # dock at reset below this share of the capacity
     "battery_full": 0.9,        # ... and leave the dock at this share (or trickle charge)
+    "room": 2.0,                # robot="sim" only: the side of the simulated square arena, m
     "seed": None,
 }
 
@@ -549,8 +550,14 @@ def make(**options: Any) -> RobotTask:
     started_sim = False
     if robot == "sim":
         seed = 0 if o["seed"] is None else int(o["seed"])
+        side = number("room", o["room"])
+        if side < 1.0:
+            raise UserError(f"room must be at least 1 m (the robot and its targets must fit), "
+                            f"got {o['room']!r}")
+        room = create2_sim.Room(side, side, patches=create2_sim.default_targets(side, side),
+                                dock_x=side / 2)
         sim = create2_sim.SimulatedCreate2(clock="wall" if realtime else "step", step=dt,
-                                           seed=seed)
+                                           seed=seed, room=room)
         started_sim = True
         port = sim.port
     else:
