@@ -23,8 +23,9 @@ franka_env.py`` and ``reacher.yaml``):
   driver does.
 - **Workspace box** (ReLoD's ``safe-bound-box``, m, base frame): x 0.3..0.7, y -0.3..0.3,
   z 0.08..0.4. `SafeDevice` cuts back or refuses a command whose predicted TCP position leaves
-  it. The prediction is ``panda_py.fk(q + dq dt)``: the exact kinematics of the commanded joint
-  motion one cycle ahead, no Jacobian and no finite differences. (ReLoD maps the joint command
+  it. The prediction is ``panda_py.fk(q + v dt + v |v| / (2 a))``: the exact kinematics of
+  where the commanded joint motion, followed by a braking at the acceleration limit, brings the
+  arm to rest; no Jacobian and no finite differences. (ReLoD maps the joint command
   through the Jacobian to a Cartesian velocity and clips that; with an FK function at hand a
   prediction of the position is simpler and exact for a robot that tracks its command.)
 - **Reset**: a random posture near ReLoD's ``return-point`` (0, 0.13, 0.02, -1.9, 0.03, 2.1,
@@ -62,7 +63,7 @@ from mintime.robots.device import RobotState, check_velocity
 from mintime.robots.safety import WATCHDOG_CYCLES, SafeDevice, SafetyLimits, WorkspaceBox
 from mintime.robots.sim_devices import BeanBag, SimulatedPanda
 from mintime.robots.task import MaskGoalTest, RobotTask
-from mintime.robots.ur5 import braking_limits
+from mintime.robots.ur5 import braking_limits, worst_on_path
 from mintime.values import integer, number
 
 #: Table 2: 150 steps (6 s at 25 Hz).
@@ -83,6 +84,9 @@ RESET_JOINT6 = (2.05, 2.15)
 #: ReLoD's reacher.yaml safe-bound-box (m, base frame).
 WORKSPACE_LOW = (0.3, -0.3, 0.08)
 WORKSPACE_HIGH = (0.7, 0.3, 0.4)
+#: The box SafeDevice enforces lies this far (m) inside the workspace: the predictions are of
+#: rest points, and the TCP path curves between predictions.
+BOX_MARGIN = 0.005
 #: move_to_joint_position's speed factor at reset (panda-py's default).
 RESET_SPEED_FACTOR = 0.2
 
@@ -166,6 +170,8 @@ class FrankaDevice:
         self.auto_recover = bool(auto_recover)
         self.action_low = -self.speed_max * np.ones(7)
         self.action_high = self.speed_max * np.ones(7)
+        #: The box `predict` checks the TCP's path against (set by `make`), or None.
+        self.workspace: WorkspaceBox | None = None
         self.sdk: Any = None
         self.panda: Any = None
         self.controller: Any = None
@@ -261,10 +267,15 @@ class FrankaDevice:
 
     # -- the workspace box's prediction ----------------------------------------------------------
     def predict(self, state: RobotState, velocity: np.ndarray, dt: float) -> np.ndarray:
-        """The TCP position after the (joint-limited) command for `dt`: ``fk(q + dq dt)``."""
+        """Where the TCP comes to rest if the arm takes the (joint-limited) command v for `dt`
+        and then brakes at `acceleration`: ``fk(q + v dt + v |v| / (2 a))``; with `workspace`
+        set, the sample of that path farthest outside it (`mintime.robots.ur5.worst_on_path`)."""
         q = np.asarray(state.flags["q"], dtype=np.float64)
-        q_next = q + self.limited(np.asarray(velocity, dtype=np.float64), q) * dt
-        return np.asarray(self.sdk.fk(q_next), dtype=np.float64)[:3, 3]
+        v = self.limited(np.asarray(velocity, dtype=np.float64), q)
+        q_next = q + v * dt
+        rest = q_next + v * np.abs(v) / (2.0 * self.acceleration)
+        return worst_on_path(lambda x: np.asarray(self.sdk.fk(x), dtype=np.float64)[:3, 3],
+                             q_next, rest, self.workspace)
 
 
 class BagTarget:
@@ -319,7 +330,11 @@ def make(**options: Any) -> RobotTask:
                           speed_max=o["speed_max"], acceleration=o["acceleration"],
                           cycle=cycle, auto_recover=auto_recover)
     limits = SafetyLimits(device.speed_max, device.acceleration, cycle)
-    box = WorkspaceBox(WORKSPACE_LOW, WORKSPACE_HIGH, device.predict) if o["workspace"] else None
+    box = None
+    if o["workspace"]:
+        box = WorkspaceBox(np.add(WORKSPACE_LOW, BOX_MARGIN),
+                           np.subtract(WORKSPACE_HIGH, BOX_MARGIN), device.predict)
+        device.workspace = box
     safe = SafeDevice(device, limits, box=box, dt=cycle,
                       watchdog_cycles=WATCHDOG_CYCLES if realtime else 0)
     if world is not None and o["camera"] == "sim":

@@ -14,11 +14,13 @@ setup "Visual-UR5-min-time"):
 - **Joint limits** (ReLoD's "Visual-UR5-min-time" ``angles_low`` / ``angles_high``, degrees):
   base 50..140, shoulder -120..-20, elbow 0..135, wrist 1 -220..-150, wrist 2 -120..-70. The
   driver slows a joint as it nears a limit so that it can brake at the acceleration limit
-  before it (``v <= sqrt(2 a d)``, d the distance left), and never commands it past.
+  before it (`braking_limits`: about ``v <= sqrt(2 a d)``, d the distance left, for braking
+  in whole command cycles), and never commands it past.
 - **Workspace box** (the same setup's ``end_effector_low`` / ``_high``, metres, UR base frame):
-  x -0.4..0.15, y 0.17..0.7, z 0.37..0.63. `SafeDevice` refuses commands whose predicted TCP
-  position leaves it; the prediction is RTDE's own forward kinematics
-  (``getForwardKinematics``) of the joint angles one cycle ahead (no Jacobian needed).
+  x -0.4..0.15, y 0.17..0.7, z 0.37..0.63. `SafeDevice` cuts back or refuses commands whose
+  predicted TCP position leaves it; the prediction (`UR5Device.predict`) is RTDE's own forward
+  kinematics (``getForwardKinematics``) of the joint angles where the arm would come to rest
+  after the command and a braking at the acceleration limit (no Jacobian needed).
 - **Home posture** (ReLoD's ``q_ref``): (1.5707, -2.0, 2.1, -3.0415, -1.5707, 3.1415) rad, by
   ``moveJ`` at every reset. A new target each episode: ``Target.draw`` (the monitor's disc at a
   random place; the target stays until it is reached, Sec. 6).
@@ -78,13 +80,17 @@ ACCELERATION = 1.4
 #: ReLoD "Visual-UR5-min-time" end_effector_low / _high (m, UR base frame).
 WORKSPACE_LOW = (-0.4, 0.17, 0.37)
 WORKSPACE_HIGH = (0.15, 0.7, 0.63)
+#: The box SafeDevice enforces lies this far (m) inside the workspace: the predictions are of
+#: rest points, and the TCP path curves between predictions, and braking ends within a cycle.
+BOX_MARGIN = 0.01
 #: speedStop's deceleration (rad/s^2; ur_rtde's default is 10).
 STOP_DECELERATION = 10.0
 #: The reset's moveJ (SenseAct's reset: movej at 1.05 rad/s and 1.4 rad/s^2, ur_rtde's defaults).
 RESET_SPEED = 1.05
 RESET_ACCELERATION = 1.4
-#: A joint is stopped this far (rad) short of its limit.
-LIMIT_BUFFER = 0.001
+#: A joint aims to stop this far (rad, 0.6 degrees) short of its limit: room for the
+#: controller's lag behind a command that drops faster than it can follow.
+LIMIT_BUFFER = 0.01
 #: SenseAct's protective-stop policy: at most 10 unlocks in 600 s.
 MAX_UNLOCKS = 10
 UNLOCK_WINDOW = 600.0
@@ -148,15 +154,43 @@ def simulated_sdk(world: SimulatedUR5) -> SdkFactory:
     return connect
 
 
+#: Points of a predicted joint path at which the TCP is checked against the box.
+PATH_SAMPLES = (0.25, 0.5, 0.75, 1.0)
+
+
+def worst_on_path(fk: Callable[[np.ndarray], np.ndarray], q_next: np.ndarray,
+                  rest: np.ndarray, box: Any) -> np.ndarray:
+    """The TCP position `fk` at `rest`; with a box (``excess(xyz)``), the TCP farthest outside
+    it among the next cycle's joint angles `q_next` and the samples `PATH_SAMPLES` of the
+    joint path from there to `rest` (the rest point when none is outside)."""
+    end = fk(rest)
+    if box is None:
+        return end
+    worst, excess = end, box.excess(end)
+    for s in (0.0, *PATH_SAMPLES[:-1]):
+        point = fk(q_next + s * (rest - q_next))
+        e = box.excess(point)
+        if e > excess:
+            worst, excess = point, e
+    return worst
+
+
 def braking_limits(q: np.ndarray, low: np.ndarray, high: np.ndarray, acceleration: float,
                    cycle: float) -> tuple[np.ndarray, np.ndarray]:
-    """Per joint, the velocity range that lets it stop before its limits: toward a limit at
-    distance d at most ``min(sqrt(2 a d), d / cycle)``, and nothing past it."""
+    """Per joint, the velocity range that lets it stop before its limits when it slows by
+    ``a * cycle`` per command cycle: toward a limit at distance d, v with
+    ``v^2 / (2 a) + v cycle / 2 <= d`` (the distance covered while braking in whole cycles), so
+    ``v <= a (sqrt(cycle^2 / 4 + 2 d / a) - cycle / 2)``; nothing past the limit."""
     up = np.maximum(high - LIMIT_BUFFER - q, 0.0)
     down = np.maximum(q - (low + LIMIT_BUFFER), 0.0)
-    v_up = np.minimum(np.sqrt(2.0 * acceleration * up), up / cycle)
-    v_down = np.minimum(np.sqrt(2.0 * acceleration * down), down / cycle)
-    return -v_down, v_up
+    # Half the acceleration: a joint still speeding up when it meets the curve can be up to
+    # two cycles' worth of acceleration above it; braking at the full rate absorbs that.
+    a, c = acceleration / 2.0, cycle
+
+    def most(d: np.ndarray) -> np.ndarray:
+        return np.minimum(a * (np.sqrt(c * c / 4.0 + 2.0 * d / a) - c / 2.0), d / c)
+
+    return -most(down), most(up)
 
 
 class UR5Device:
@@ -192,6 +226,8 @@ class UR5Device:
         self.receive: Any = None
         self.dashboard: Any = None
         self.failed_commands = 0
+        #: The box `predict` checks the TCP's path against (set by `make`), or None.
+        self.workspace: WorkspaceBox | None = None
         self._unlocks: list[float] = []
         self._closed = False
 
@@ -281,12 +317,23 @@ class UR5Device:
 
     # -- the workspace box's prediction ----------------------------------------------------------
     def predict(self, state: RobotState, velocity: np.ndarray, dt: float) -> np.ndarray:
-        """The TCP position (base frame) after `velocity` for `dt`: RTDE's forward kinematics
-        of the joint angles then (the braking-limited command the driver would send)."""
+        """Where the TCP (base frame) comes to rest if the arm takes the command for `dt` and
+        then brakes at `acceleration`: RTDE's forward kinematics of
+        ``q + (qd + v) dt / 2 + v |v| / (2 a)`` (v the joint-limited command the driver would
+        send, qd the joints' speed now: the ramp from qd to v, then the braking distance).
+        Predicting the rest point, not just the next cycle's position, is what keeps a robot
+        that cannot stop within one cycle in the box. The TCP's path there is curved: with
+        `workspace` set, the point of the path (sampled at a quarter, half, three quarters and
+        the end of the joint motion from the next cycle's angles on, and at those angles)
+        farthest outside it is returned."""
         q = np.asarray(state.flags["q"], dtype=np.float64)
-        q_next = q + self.full_command(np.asarray(velocity, dtype=np.float64), q) * dt
-        return np.asarray(self.control.getForwardKinematics(q_next.tolist()),
-                          dtype=np.float64)[:3]
+        v = self.full_command(np.asarray(velocity, dtype=np.float64), q)
+        qd = np.zeros(6)
+        qd[list(self.joints)] = state.velocity
+        q_next = q + 0.5 * (qd + v) * dt
+        rest = q_next + v * np.abs(v) / (2.0 * self.acceleration)
+        return worst_on_path(lambda x: np.asarray(self.control.getForwardKinematics(
+            x.tolist()), dtype=np.float64)[:3], q_next, rest, self.workspace)
 
 
 class SimTarget:
@@ -379,7 +426,11 @@ def make(**options: Any) -> RobotTask:
                        speed_max=o["speed_max"], acceleration=o["acceleration"], cycle=cycle,
                        auto_unlock=auto_unlock)
     limits = SafetyLimits(device.speed_max, device.acceleration, cycle)
-    box = WorkspaceBox(WORKSPACE_LOW, WORKSPACE_HIGH, device.predict) if o["workspace"] else None
+    box = None
+    if o["workspace"]:
+        box = WorkspaceBox(np.add(WORKSPACE_LOW, BOX_MARGIN),
+                           np.subtract(WORKSPACE_HIGH, BOX_MARGIN), device.predict)
+        device.workspace = box
     safe = SafeDevice(device, limits, box=box, dt=cycle,
                       watchdog_cycles=WATCHDOG_CYCLES if realtime else 0)
     if world is not None and o["camera"] == "sim":
