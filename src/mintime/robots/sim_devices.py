@@ -209,7 +209,7 @@ class SimulatedUR5(_Recorder):
     """
 
     def __init__(self, home: Any, cycle: float = 0.04, image_size: tuple[int, int] = (90, 160),
-                 hfov: float = math.radians(70.0), monitor_distance: float = 0.45) -> None:
+                 hfov: float = math.radians(70.0), monitor_distance: float = 0.47) -> None:
         super().__init__()
         self.cycle = float(cycle)
         self.home = np.asarray(home, dtype=np.float64).copy()
