@@ -25,6 +25,7 @@ from mintime.robots import create2  # noqa: E402
 from mintime.robots import open_interface as oi  # noqa: E402
 from mintime.robots.create2 import GREEN_HSV, Create2, make  # noqa: E402
 from mintime.robots.create2_sim import (  # noqa: E402
+    ROOM_SIDE,
     Create2World,
     SimulatedCreate2,
     running_simulator,
@@ -241,14 +242,15 @@ def test_close_stops_pauses_and_closes_the_interface(sim):
 
 
 def test_the_camera_sees_the_target_grow_as_the_robot_drives_up():
-    far = Create2World(pose=(1.0, 0.6, math.pi / 2)).render(120, 160)
-    near = Create2World(pose=(1.0, 1.35, math.pi / 2)).render(120, 160)
-    away = Create2World(pose=(1.0, 1.35, -math.pi / 2)).render(120, 160)
+    middle = ROOM_SIDE / 2     # the north wall's target is centred at x = middle
+    far = Create2World(pose=(middle, ROOM_SIDE - 1.4, math.pi / 2)).render(120, 160)
+    near = Create2World(pose=(middle, ROOM_SIDE - 0.45, math.pi / 2)).render(120, 160)
+    away = Create2World(pose=(middle, ROOM_SIDE - 0.45, -math.pi / 2)).render(120, 160)
     fractions = [float(GREEN_HSV.mask(image).mean()) for image in (far, near, away)]
     assert 0.02 < fractions[0] < 0.2 <= fractions[1]
     assert fractions[2] == 0.0
     # Turned a little to the left, the target moves to the right of the image.
-    turned = Create2World(pose=(1.0, 1.0, math.pi / 2 + 0.3)).render(120, 160)
+    turned = Create2World(pose=(middle, middle, math.pi / 2 + 0.3)).render(120, 160)
     columns = np.nonzero(GREEN_HSV.mask(turned).any(axis=0))[0]
     assert columns.mean() > 80
 

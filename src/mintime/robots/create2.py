@@ -63,6 +63,7 @@ from mintime.envs.image_goals import CREATE_REACHER_FRACTION, ColourRange
 from mintime.errors import UserError
 from mintime.robots import open_interface as oi
 from mintime.robots.camera import make_camera
+from mintime.robots.create2_sim import ROOM_SIDE
 from mintime.robots.device import RobotSafetyStop, RobotState
 from mintime.robots.safety import WATCHDOG_CYCLES, SafeDevice, SafetyLimits
 from mintime.robots.task import MaskGoalTest, RobotTask
@@ -107,7 +108,7 @@ OPTIONS: dict[str, Any] = {
     "mode": "safe",             # the OI mode to drive in: "safe" or "full" (no reflexes)
     "battery_low": 0.3,         # dock at reset below this share of the capacity
     "battery_full": 0.9,        # ... and leave the dock at this share (or trickle charge)
-    "room": 2.0,                # robot="sim" only: the side of the simulated square arena, m
+    "room": ROOM_SIDE,          # robot="sim" only: the side of the simulated square arena, m
     "seed": None,
 }
 

@@ -10,7 +10,7 @@ The robot (`Create2World`, usable on its own):
 - Differential drive: wheel base 235 mm, wheel velocities -500..500 mm/s (OI spec), integrated
   exactly along arcs. Encoders count the wheels' travel at 508.8 counts per revolution of a
   72 mm wheel (the spec's figures), also when a wheel slips against a wall.
-- A rectangular room (default 2 m x 2 m, walls 0.5 m high) with green targets (the paper's
+- A rectangular room (default 1.8 m x 1.8 m, walls 0.5 m high) with green targets (the paper's
   green sticky notes, Sec. 6) on its walls and the Home Base (dock) against the south wall.
   The robot is a disc of radius 0.17 m that cannot pass through a wall; touching one with its
   front half presses the left / right bumper.
@@ -79,6 +79,9 @@ DOCK_TURN_RATE = 2.0
 SUBSTEP = oi.STREAM_PERIOD
 
 WALLS = ("west", "east", "south", "north")
+#: The side of the default square arena, m: with it the initial random policy's hit rate is
+#: close to Table 2's (docs/robots/create2.md).
+ROOM_SIDE = 1.8
 
 #: The simulators running in this process, by port (so that camera="sim" finds the renderer of
 #: a simulator whose port was given as the robot).
@@ -107,12 +110,13 @@ class Patch:
 class Room:
     """The arena: x in [0, width], y in [0, depth] metres; patches on the walls."""
 
-    width: float = 2.0
-    depth: float = 2.0
+    width: float = ROOM_SIDE
+    depth: float = ROOM_SIDE
     wall_height: float = 0.5
-    patches: tuple[Patch, ...] = field(default_factory=lambda: default_targets(2.0, 2.0))
+    patches: tuple[Patch, ...] = field(
+        default_factory=lambda: default_targets(ROOM_SIDE, ROOM_SIDE))
     #: The dock: centre along the south wall (x), the docked robot faces the wall.
-    dock_x: float = 1.0
+    dock_x: float = ROOM_SIDE / 2
 
     def dock_pose(self) -> tuple[float, float, float]:
         return (self.dock_x, ROBOT_RADIUS + 0.01, -math.pi / 2)
