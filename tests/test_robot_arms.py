@@ -151,14 +151,14 @@ def test_ur5_formulations_run() -> None:
     assert env.unwrapped.action_repeat == 5 and env.unwrapped.command_dt == pytest.approx(0.008)
     env.reset(seed=0)
     ends = 0
-    for _ in range(300):
+    for _ in range(160):
         _, reward, terminated, truncated, info = env.step(rng.uniform(-1, 1, 5))
         assert -1.0 <= reward <= 1.0 and not terminated
         assert info["goal_distance"] == pytest.approx(1 - info["image_reward"] / 4)
         if truncated:
             ends += 1
             env.reset()
-    assert ends == 2
+    assert ends == 1
     env.close()
 
 

@@ -44,6 +44,11 @@ franka_env.py`` and ``reacher.yaml``):
 ``robot="sim"`` (the default) gives the driver `SimulatedPanda`'s panda_py stand-in
 (`mintime.robots.sim_devices`); any other value is the robot's hostname / IP (panda_py imported
 then: ``pip install mintime[franka]``).
+
+Tested (tests/test_robot_arms.py, on the simulated SDK in simulated time; no SDK installed, no
+robot attached): command signs and speeds, stop and close, the safety stops, the
+formulations, random-policy hits, the UserErrors for a missing SDK and an unreachable robot;
+docs/robots/franka.md.
 """
 
 from __future__ import annotations

@@ -36,7 +36,11 @@ paper's set-ups, Sec. 6; choices of ours are marked as such):
   symbol's were chosen so that a random policy hits the goal about as often as Table 2 says the
   real one did (docs/robots/vector.md).
 
-Test hooks (not SDK methods): ``SimulatedUR5.triggerProtectiveStop`` is the SDK's own name;
+Tested through the drivers (tests/test_robot_arms.py, tests/test_vector.py): command signs and
+speeds, stops, protective stop / reflex / cliff / pick-up, the workspace boxes, the goal images,
+random-policy hits (docs/robots/*.md give the counts per 20K steps).
+
+Test hooks (not SDK methods): ``SimulatedRTDEControl.triggerProtectiveStop`` is the SDK's own;
 ``SimulatedPanda.inject_reflex()``; ``SimulatedVector.inject(cliff=..., picked_up=...,
 on_charger=...)``. Each world records the SDK calls it got in `calls` (name, args).
 """

@@ -40,6 +40,11 @@ value is the robot's IP address; ur_rtde is imported then (``pip install mintime
 With a real robot the target is drawn by `ScreenTarget` (a full-screen matplotlib window on the
 monitor, as ReLoD's MonitorTarget) and the camera is an OpenCV source (``camera=0``, a
 /dev/videoN path...).
+
+Tested (tests/test_robot_arms.py, on the simulated SDK in simulated time; no SDK installed, no
+robot attached): command signs and speeds, stop and close, the safety stops, the
+formulations, random-policy hits, the UserErrors for a missing SDK and an unreachable robot;
+docs/robots/ur5.md.
 """
 
 from __future__ import annotations

@@ -32,6 +32,11 @@ The task (`make(**options) -> RobotTask`):
 (`mintime.robots.sim_devices`): the same `VectorDevice` and `VectorCamera` code runs. Any other
 value is the robot's serial number ("" for the SDK's default robot); anki_vector is imported
 then (``pip install mintime[vector]``).
+
+Tested (tests/test_vector.py, on the simulated SDK in simulated time; no SDK installed, no
+robot attached): command signs and speeds, stop and close, the safety stops, the
+formulations, random-policy hits, the UserErrors for a missing SDK and an unreachable robot;
+docs/robots/vector.md.
 """
 
 from __future__ import annotations
