@@ -78,12 +78,13 @@ class PinholeCamera:
                  axis_u: int, axis_v: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Where each ray meets the plane ``world[normal_axis] = level``: a mask of the rays
         that meet it in front of the camera, and the world coordinates `axis_u`, `axis_v` of
-        the meeting points (garbage where the mask is false)."""
+        the meeting points (the camera's own where the mask is false)."""
         denom = rays[:, normal_axis]
         height = level - float(position[normal_axis])
         with np.errstate(divide="ignore", invalid="ignore"):
             t = height / denom
         hit = np.isfinite(t) & (t > 0)
+        t = np.where(hit, t, 0.0)
         u = position[axis_u] + t * rays[:, axis_u]
         v = position[axis_v] + t * rays[:, axis_v]
         return hit, u, v
