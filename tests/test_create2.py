@@ -198,6 +198,23 @@ def test_the_driver_survives_garbage_corrupted_and_dropped_frames(sim, robot):
     robot.stop()
 
 
+def test_sync_mode_survives_a_dropped_frame(stepped):
+    device = Create2(stepped.port, sync=True, frame_timeout=0.1)
+    device.connect()
+    try:
+        device.command(np.array([100.0, 100.0]))
+        first = device.read().position
+        stepped.drop_frames(1)
+        device.command(np.array([100.0, 100.0]))          # its frame is lost: a timeout
+        assert device.missed_frames == 1
+        device.command(np.array([100.0, 100.0]))          # the next one is answered
+        assert device.missed_frames == 1
+        # Two more commands of 45 ms at 100 mm/s since `first`: 9 mm on each wheel.
+        assert device.read().position - first == pytest.approx([0.009, 0.009], abs=0.001)
+    finally:
+        device.close()
+
+
 def test_query_list_and_sensors_answer_on_the_line(sim):
     with serial.Serial(sim.port, oi.BAUD_RATE, timeout=0.5) as port:
         port.write(oi.start() + oi.safe())
@@ -314,27 +331,33 @@ def test_low_battery_docks_and_waits_until_charged(caplog):
 
 
 def test_min_time_random_policy_reaches_the_green_target(stepped):
-    """A uniform random policy under MinimumTime(time_limit=333) reaches the goal within a
-    few hundred steps (seeded, so the count is reproducible)."""
+    """A uniform random policy under MinimumTime(time_limit=333) for 700 steps: it reaches the
+    goal, more than once, each time some way into a sub-episode (seeded: reproducible)."""
     env = MinimumTime(make(robot=stepped.port, realtime=False, image_size=SMALL, seed=0),
                       time_limit=create2.TIME_LIMIT, reset_penalty=20)
     rng = np.random.default_rng(1)
     try:
         obs, _ = env.reset(seed=0)
         assert obs["pixels"].shape == (9, *SMALL) and obs["proprio"].shape == (4,)
-        hits, timeouts, steps = 0, 0, 0
-        while steps < 1500 and hits == 0:
+        hits, timeouts, lengths, sub = 0, 0, [], 0
+        for _ in range(700):
             obs, reward, terminated, truncated, info = env.step(rng.uniform(-1, 1, 2))
-            steps += 1
+            sub += 1
             assert reward == -1.0
             if terminated:
                 hits += 1
                 assert info["mask_fraction"] >= create2.CREATE_REACHER_FRACTION
-                assert info["task_episode"]["length"] == steps + 20 * timeouts
+                lengths.append(info["task_episode"]["length"])
+                assert info["task_episode"]["timeouts"] == timeouts
+                assert sub > 5                        # not a start on the goal
+                timeouts, sub = 0, 0
+                env.reset()                           # a new task episode
             elif truncated:
                 timeouts += 1
-                env.reset()
-        assert hits == 1, f"no hit in {steps} steps"
+                sub = 0
+                env.reset()                           # the same task episode, goal kept
+        assert hits >= 2, f"{hits} hits in 700 steps"
+        assert all(0 < n <= 700 + 20 * 3 for n in lengths)
         assert env.unwrapped.device.device.missed_frames == 0
     finally:
         env.close()

@@ -708,14 +708,5 @@ def _drive_to_wheels(velocity: int, radius: int) -> tuple[float, float]:
     return velocity * (radius - half) / radius, velocity * (radius + half) / radius
 
 
-def coverage(image: np.ndarray, colour: tuple[int, int, int] = TARGET_RGB) -> float:
-    """Share of the pixels of `image` that are target green (any shade of it)."""
-    # A patch's shades are multiples of its colour: compare the hue by the channel ratios.
-    img = image.astype(np.int32)
-    r, g, b = img[..., 0], img[..., 1], img[..., 2]
-    return float(((g > r + 40) & (g > b + 40)).mean())
-
-
-__all__ = ["Create2World", "Patch", "Room", "SimulatedCreate2", "coverage", "default_targets",
+__all__ = ["Create2World", "Patch", "Room", "SimulatedCreate2", "default_targets",
            "render_room", "running_simulator"]
-
