@@ -12,11 +12,14 @@ from gymnasium.utils.env_checker import check_env
 
 import mintime
 from mintime.envs.dm_control_tasks import BallInCupEnv, ReacherEnv
+from mintime.envs.registry import ROBOT_ENV_IDS
 
 # The pixel tasks (Dict observations, rendering) have their own tests in tests/test_visual.py.
 PIXEL_ENV_IDS = ("visual-reacher-easy", "visual-reacher-hard", "visual-ball-in-cup",
                  "sim-visual-reacher")
-ENV_IDS = [env_id for env_id in mintime.ENVS if env_id not in PIXEL_ENV_IDS]
+# The robot tasks (simulated devices behind their SDKs) have theirs in tests/test_robot_*.py.
+ENV_IDS = [env_id for env_id in mintime.ENVS
+           if env_id not in PIXEL_ENV_IDS and env_id not in ROBOT_ENV_IDS]
 FORMULATIONS = ["min-time", "guiding", "contact"]
 
 

@@ -206,15 +206,22 @@ class Trainer:
         if resume_state is not None:
             self._restore(resume_state)
             self._open_logs(resume_state["logs"])
-            if getattr(self.env.unwrapped, "needs_reset", False):
+        else:  # a new run, or one resumed before its first checkpoint: from step 0
+            self._open_logs({} if resuming else None)
+        try:
+            if resume_state is None:
+                self._apply_curriculum()
+                self.obs, _ = self.env.reset()
+            elif getattr(self.env.unwrapped, "needs_reset", False):
                 # A robot (or a remote env) is where it is, not where the checkpoint was:
                 # reset it, keeping the restored goal.
                 self._apply_curriculum()
                 self.obs, _ = self.env.reset(options={"keep_goal": True})
-        else:  # a new run, or one resumed before its first checkpoint: from step 0
-            self._open_logs({} if resuming else None)
-            self._apply_curriculum()
-            self.obs, _ = self.env.reset()
+        except RobotSafetyStop as stop:  # nothing new happened: the last checkpoint stands
+            self._close_logs()
+            print(f"mintime train: {stop} before the first step; fix it, then start again "
+                  f"(or --resume {self.run.path})", file=sys.stderr)
+            return SAFETY_STOP_STATUS
         config, c = self.config, self.counters
         every = {"checkpoint": config.checkpoint_every, "save": config.save_every,
                  "log": config.log_every, "eval": config.eval_every or config.steps + 1}

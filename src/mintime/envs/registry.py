@@ -182,6 +182,11 @@ ENVS: dict[str, EnvSpec] = {
 }
 
 
+#: The robot tasks (mintime.robots): tested by tests/test_robot_*.py, test_create2.py, ...
+ROBOT_ENV_IDS = ("ur5-visual-reacher", "franka-visual-reacher", "create-reacher",
+                 "vector-charger-detector")
+
+
 def formulation_defaults(env_id: str, formulation: str) -> dict[str, Any]:
     """The formulation's option defaults for `env_id` (the paper's time limit of a robot
     task, ...); {} for an unknown env or formulation (reported where the task is built)."""

@@ -1,0 +1,129 @@
+"""The robot tasks through mintime's front door: the registry, `mintime train` and `hits`.
+
+The drivers, the simulated devices and the shared robot pieces have their own tests
+(test_create2.py, test_robot_arms.py, test_vector.py, test_robot_*.py); here the tasks are
+built by `mintime.make` and run by the training loop: their paper defaults, a safety stop
+ending a run (exit 4, checkpoint kept) and the run resumed on a robot that is where it is.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+import warnings
+
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import mintime
+from mintime.cli import main
+from mintime.config import TrainConfig
+from mintime.envs.registry import ROBOT_ENV_IDS
+from mintime.loop import SAFETY_STOP_STATUS, train
+from mintime.rundir import RunDir
+
+SMALL = ["--hidden", "16,16", "--batch-size", "8", "--warmup", "40", "--threads", "1",
+         "--quiet"]
+#: The paper's min-time time limits (Sec. 6, Table 2).
+PAPER_TIME_LIMITS = {"ur5-visual-reacher": 150, "franka-visual-reacher": 150,
+                     "create-reacher": 333, "vector-charger-detector": 300}
+
+
+@pytest.mark.parametrize("env_id", ROBOT_ENV_IDS)
+def test_robot_tasks_have_the_papers_time_limits_and_pass_the_env_checker(env_id):
+    assert TrainConfig(env=env_id).time_limit == PAPER_TIME_LIMITS[env_id]
+    assert TrainConfig(env="reacher-easy").time_limit == 1000  # not a robot: unchanged
+    env = mintime.make(env_id, seed=0, realtime=False)
+    assert env.time_limit == PAPER_TIME_LIMITS[env_id]
+    obs, _ = env.reset()
+    assert obs["pixels"].dtype == np.uint8 and obs["pixels"].shape[0] == 9
+    assert "prev_action" in obs  # the paper's robots observe their previous action
+    if env_id not in ("create-reacher", "vector-charger-detector"):
+        # (A mobile base's reset manoeuvres from wherever it is, like the robot: a seeded
+        # reset re-seeds the manoeuvre, not the room, so check_env's determinism test cannot
+        # hold; test_create2.py and test_vector.py cover their API.)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            check_env(env, skip_render_check=True)
+    env.close()
+
+
+@pytest.mark.parametrize("env_id", ["ur5-visual-reacher", "franka-visual-reacher"])
+def test_guiding_versions_are_appendix_a3s(env_id):
+    env = mintime.make(env_id, formulation="guiding", seed=0, realtime=False)
+    assert env.episode_length == 150 and env.unwrapped.action_repeat == 5
+    env.reset()
+    _, reward, _, _, info = env.step(np.zeros(env.action_space.shape, np.float32))
+    # Appendix A.3's image reward, as the guiding formulation's -distance (1 at the goal)
+    assert reward == pytest.approx(1.0 if info["goal_reached"] else
+                                   info["image_reward"] / 4.0 - 1.0)
+    env.close()
+
+
+def test_envs_lists_the_robot_tasks_with_their_defaults(capsys):
+    assert main(["envs"]) == 0
+    out = capsys.readouterr().out
+    for env_id, limit in PAPER_TIME_LIMITS.items():
+        assert env_id in out
+        assert f"time_limit={limit}" in out
+
+
+def test_train_and_hits_run_on_a_robot_task(tmp_path, capsys):
+    run = tmp_path / "run"
+    assert main(["train", "--env", "vector-charger-detector", "--env-kwargs", "realtime:False",
+                 "--steps", "120", *SMALL, "--run-dir", str(run)]) == 0
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["env_steps"] > 0 and summary["time_limit"] == 300
+    assert main(["hits", "--env", "create-reacher", "--env-kwargs", "realtime:False",
+                 "--time-limits", "333", "--seeds", "1", "--steps", "400",
+                 "--out", str(tmp_path / "hits")]) == 0
+    assert "create-reacher" in capsys.readouterr().out
+    assert (tmp_path / "hits" / "hits.csv").is_file()
+
+
+def test_a_robot_option_that_does_not_exist_is_exit_2(tmp_path, capsys):
+    assert main(["train", "--env", "ur5-visual-reacher", "--env-kwargs", "gripper:open",
+                 "--quiet", "--run-dir", str(tmp_path / "r")]) == 2
+    assert "gripper" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+
+
+def test_a_safety_stop_checkpoints_exits_4_and_the_run_resumes(tmp_path, capsys):
+    from mintime.robots.create2_sim import SimulatedCreate2
+
+    robot = SimulatedCreate2(clock="step", step=0.045, seed=3)
+    try:
+        config = TrainConfig.from_dict({
+            "env": "create-reacher", "steps": 1_000_000, "hidden": (16, 16), "batch_size": 8,
+            "warmup": 40, "threads": 1, "checkpoint_every": 50,
+            "env_kwargs": {"robot": robot.port, "realtime": False, "image_size": (48, 64)}})
+        run = tmp_path / "run"
+        def lift_once_running() -> None:  # a wheel drop once the run has a checkpoint
+            while not list((run / "checkpoints").glob("step_*.pt")) and not done.is_set():
+                time.sleep(0.01)
+            robot.inject_wheel_drop(left=True)
+
+        done = threading.Event()
+        lifted = threading.Thread(target=lift_once_running)
+        lifted.start()
+        try:
+            assert train(config, run, quiet=True) == SAFETY_STOP_STATUS
+        finally:
+            done.set()
+            lifted.join()
+        err = capsys.readouterr().err
+        assert "wheel drop" in err and "checkpoint saved" in err
+        assert robot.world.left == 0 and robot.world.right == 0  # stopped, and stays so
+        assert list((run / "checkpoints").glob("step_*.pt"))
+        assert not (run / "summary.json").exists()
+        # Put back on the floor, the run continues: a reset first (the robot is not where the
+        # checkpoint was), then to its new budget.
+        robot.clear_faults()
+        stopped_at = RunDir(run).checkpoint_steps()[-1]
+        budget = str(stopped_at + 60)
+        assert main(["train", "--resume", str(run), "--steps", budget, "--quiet"]) == 0
+        assert json.loads((run / "summary.json").read_text())["step"] >= stopped_at + 60
+    finally:
+        robot.close()
