@@ -127,3 +127,30 @@ def test_a_safety_stop_checkpoints_exits_4_and_the_run_resumes(tmp_path, capsys)
         assert json.loads((run / "summary.json").read_text())["step"] >= stopped_at + 60
     finally:
         robot.close()
+
+
+def test_a_robot_task_learns_in_async_and_remote_local_modes(tmp_path):
+    """The paper's robots learn asynchronously (ReLoD): the learner process takes pixel
+    transitions and sends the encoder and actor back; remote-local over loopback likewise."""
+    from tests.processes import finish, free_port, spawn
+
+    task = ["--env", "ur5-visual-reacher", "--env-kwargs", "realtime:False", "image_size:48,64",
+            "--steps", "160", *SMALL]
+    run = tmp_path / "async"
+    assert main(["train", *task, "--mode", "async", "--learner-threads", "1",
+                 "--run-dir", str(run)]) == 0
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["updates"] > 0 and summary["transitions_received"] == summary["env_steps"]
+
+    address = f"tcp://127.0.0.1:{free_port()}"
+    learner = spawn("learner", "--listen", address, "--token", "t", "--run-dir",
+                    str(tmp_path / "learner"), "--quiet")
+    robot = spawn("train", *task, "--mode", "remote-local", "--remote", address, "--token", "t",
+                  "--run-dir", str(tmp_path / "robot"))
+    status, err = finish(robot)
+    assert status == 0, err
+    assert finish(learner)[0] == 0
+    sent = json.loads((tmp_path / "robot" / "summary.json").read_text())
+    held = json.loads((tmp_path / "learner" / "learner.json").read_text())
+    assert sent["transitions_sent"] == held["transitions_received"] == sent["env_steps"]
+    assert held["updates"] > 0
