@@ -127,24 +127,17 @@ def test_eval_policy_that_does_not_fit_the_task_exit_2(async_run, tmp_path, caps
 
 
 def test_sigterm_checkpoints_the_learner_and_the_run_resumes(tmp_path):
-    import os
     import signal
-    import subprocess
-    import sys
-    import time
 
     import mintime.rundir as rundir
+    from tests.processes import spawn, wait_for
 
     run = tmp_path / "r"
-    process = subprocess.Popen(
-        [sys.executable, "-m", "mintime", "train", *FAST, "--mode", "async", "--steps",
-         "1000000", "--checkpoint-every", "100000", "--run-dir", str(run)],
-        env={**os.environ, "PYTHONHASHSEED": "0"}, stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 120
-    while not ((run / "episodes.csv").is_file() and len(read_rows(run / "episodes.csv")) > 30):
-        assert time.monotonic() < deadline and process.poll() is None
-        time.sleep(0.05)
+    process = spawn("train", *FAST, "--mode", "async", "--steps", "1000000",
+                    "--checkpoint-every", "100000", "--run-dir", str(run))
+    wait_for(lambda: process.poll() is not None or (
+        (run / "episodes.csv").is_file() and len(read_rows(run / "episodes.csv")) > 30))
+    assert process.poll() is None
     process.send_signal(signal.SIGTERM)
     assert process.wait(timeout=60) == 0
     assert "checkpoint saved" in process.stderr.read()

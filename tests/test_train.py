@@ -5,10 +5,7 @@ from __future__ import annotations
 import csv
 import hashlib
 import json
-import os
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -18,6 +15,7 @@ import pytest
 from mintime.cli import main
 from mintime.config import TrainConfig, load_config
 from mintime.loop import EPISODE_COLUMNS
+from tests.processes import spawn, wait_for
 
 # A small, fast run: dot-reacher with a large goal region and a short time limit has many
 # task episodes (and timeouts).
@@ -243,18 +241,8 @@ def test_corrupt_checkpoint_falls_back_then_exit_2_when_none_valid(tmp_path, cap
     del older
 
 
-def _spawn(args: list[str]) -> subprocess.Popen:
-    env = {**os.environ, "PYTHONHASHSEED": "0"}
-    return subprocess.Popen([sys.executable, "-m", "mintime", "train", *args], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-
-
-def _wait_for(predicate, timeout: float = 120.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError("timed out waiting")
-        time.sleep(0.02)
+def _spawn(args: list[str]):
+    return spawn("train", *args)
 
 
 def test_sigkill_at_any_moment_then_resume_gives_the_uninterrupted_episodes(tmp_path):
@@ -263,7 +251,7 @@ def test_sigkill_at_any_moment_then_resume_gives_the_uninterrupted_episodes(tmp_
     reference = _spawn([*args, "--run-dir", str(tmp_path / "ref")])
     victim = _spawn([*args, "--run-dir", str(tmp_path / "victim")])
     checkpoints = tmp_path / "victim" / "checkpoints"
-    _wait_for(lambda: len(list(checkpoints.glob("*.sha256"))) >= 2 or victim.poll() is not None)
+    wait_for(lambda: len(list(checkpoints.glob("*.sha256"))) >= 2 or victim.poll() is not None)
     time.sleep(float(np.random.default_rng().uniform(0.0, 0.5)))  # any moment after
     victim.send_signal(signal.SIGKILL)
     victim.wait()
@@ -285,7 +273,7 @@ def test_sigterm_checkpoints_and_exits_cleanly(tmp_path):
     run = tmp_path / "r"
     process = _spawn([*FAST, "--steps", "1000000", "--checkpoint-every", "100000",
                       "--run-dir", str(run)])
-    _wait_for(lambda: (run / "episodes.csv").is_file()
+    wait_for(lambda: (run / "episodes.csv").is_file()
               and len(read_rows(run / "episodes.csv")) > 5)
     process.send_signal(signal.SIGTERM)
     assert process.wait(timeout=60) == 0
