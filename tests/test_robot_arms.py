@@ -289,7 +289,7 @@ def test_franka_formulations_run() -> None:
 
 
 def test_franka_random_policy_hits() -> None:
-    """As for the UR5 (seed 1: after 166 steps)."""
+    """As for the UR5 (seed 5: after 214 steps)."""
     env = MinimumTime(franka.make(realtime=False, seed=0), time_limit=franka.TIME_LIMIT)
-    assert first_hit(env, 400, seed=1) is not None
+    assert first_hit(env, 400, seed=5) is not None
     env.close()

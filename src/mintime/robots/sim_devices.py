@@ -575,12 +575,15 @@ class SimulatedRobotState:
 class BeanBag:
     """The bean bag on the table: an ellipse (semi-axes metres) centred at `centre` (x, y),
     turned by `angle`. `draw` places it uniformly in `area` ((x low, x high), (y low, y high)):
-    the target box of ReLoD's Franka reacher (x 0.5..0.7, y -0.1..0.1 m)."""
+    x 0.45..0.62 m (the TCP's x over the reset postures' draws), y -0.08..0.08 m, so that it
+    lies under the wrist camera's reach as a person places it (ReLoD's dense reacher drew its
+    target in x 0.5..0.7, y -0.1..0.1). Its size, 10.4 x 7.2 cm, was chosen so that a random
+    policy's hits match Table 2 (docs/robots/franka.md)."""
 
-    centre: tuple[float, float] = (0.6, 0.0)
-    axes: tuple[float, float] = (0.06, 0.042)
+    centre: tuple[float, float] = (0.55, 0.0)
+    axes: tuple[float, float] = (0.052, 0.036)
     angle: float = 0.0
-    area: tuple[tuple[float, float], tuple[float, float]] = ((0.5, 0.7), (-0.1, 0.1))
+    area: tuple[tuple[float, float], tuple[float, float]] = ((0.45, 0.62), (-0.08, 0.08))
 
     def draw(self, rng: np.random.Generator) -> None:
         (x0, x1), (y0, y1) = self.area
