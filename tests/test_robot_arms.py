@@ -293,3 +293,20 @@ def test_franka_random_policy_hits() -> None:
     env = MinimumTime(franka.make(realtime=False, seed=0), time_limit=franka.TIME_LIMIT)
     assert first_hit(env, 400, seed=5) is not None
     env.close()
+
+
+@pytest.mark.parametrize("module", [ur5, franka])
+def test_targets_survive_a_state_round_trip(module) -> None:
+    """get_state / set_state restore the target (the UR5's disc, the Franka's bag); the robot
+    needs a reset after set_state, and a goal-keeping reset keeps the target."""
+    env = module.make(realtime=False, seed=0)
+    env.reset()
+    state = env.get_state()
+    kept = env.target.get_state()
+    env.reset()  # a new goal
+    assert env.target.get_state() != kept
+    env.set_state(state)
+    assert env.target.get_state() == kept and env.needs_reset
+    env.reset(options={"keep_goal": True})
+    assert env.target.get_state() == kept
+    env.close()
