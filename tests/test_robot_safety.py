@@ -75,10 +75,12 @@ class RecordingDevice:
         return [v for name, v in self.calls if name == "command"]
 
 
+# (No subnormals: the training tests turn on torch.set_flush_denormal, process-wide, and
+# hypothesis refuses to draw them then. 5e-324 and friends still come from sampled_from.)
 WILD = st.one_of(
-    st.floats(allow_nan=True, allow_infinity=True),
-    st.sampled_from([np.nan, np.inf, -np.inf, 1e300, -1e300, 0.0]),
-    st.floats(-5.0, 5.0),
+    st.floats(allow_nan=True, allow_infinity=True, allow_subnormal=False),
+    st.sampled_from([np.nan, np.inf, -np.inf, 1e300, -1e300, 0.0, 5e-324]),
+    st.floats(-5.0, 5.0, allow_subnormal=False),
 )
 ACTION = st.lists(WILD, min_size=3, max_size=3)
 # A step is an action, or now and then a stop.
@@ -127,7 +129,7 @@ def test_commands_obey_the_limits_for_any_actions(steps: list[Any]) -> None:
 
 @SETTINGS
 @given(st.lists(ACTION, min_size=1, max_size=200),
-       st.lists(st.floats(0.05, 0.95), min_size=3, max_size=3))
+       st.lists(st.floats(0.05, 0.95, allow_subnormal=False), min_size=3, max_size=3))
 def test_the_box_keeps_the_point_inside(actions: list[Any], start: list[float]) -> None:
     """Starting inside, the positions the box predicts (here: exactly where the point goes)
     never leave it; the velocity limit holds throughout, the acceleration limit except where

@@ -101,7 +101,7 @@ OPTIONS: dict[str, Any] = {
     "frame_stack": 3,
     "goal_fraction": CREATE_REACHER_FRACTION,
     "dt": DT,
-    "realtime": True,
+    "realtime": None,           # None: on a real robot, not with robot:sim (simulated time)
     "previous_action": True,
     "max_speed": MAX_SPEED,     # mm/s, the wheel velocity of an action of +-1
     "max_acceleration": MAX_ACCELERATION,   # mm/s^2 of a wheel's command, per cycle
@@ -544,7 +544,8 @@ def make(**options: Any) -> RobotTask:
     from mintime.robots import create2_sim
 
     dt = number("dt", o["dt"])
-    realtime = bool(o["realtime"])
+    realtime = (str(o["robot"]).strip() != "sim" if o["realtime"] is None
+                else bool(o["realtime"]))
     size = image_size_option(o["image_size"])
     robot = str(o["robot"]).strip()
     sim: create2_sim.SimulatedCreate2 | None = None

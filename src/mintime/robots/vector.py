@@ -91,7 +91,7 @@ OPTIONS: dict[str, Any] = {
     "centre_tolerance": CENTRE_TOLERANCE,
     "dt": DT,
     "action_repeat": 1,
-    "realtime": True,
+    "realtime": None,           # None: on a real robot, not with robot:sim (simulated time)
     "previous_action": True,
     "speed_max": SPEED_MAX,
     "acceleration": ACCELERATION,
@@ -317,7 +317,8 @@ def make(**options: Any) -> RobotTask:
     dt = number("dt", o["dt"])
     repeat = integer("action_repeat", o["action_repeat"], 1)
     cycle = dt / repeat
-    realtime = bool(o["realtime"])
+    realtime = (str(o["robot"]).strip() != "sim" if o["realtime"] is None
+                else bool(o["realtime"]))
     sim = str(o["robot"]).strip() == "sim"
     from mintime.envs.visual import image_size_option
 
