@@ -117,3 +117,20 @@ def test_bad_timing_input_is_one_line_and_exit_2(tmp_path, capsys, args, message
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and message in err
     assert not run.exists()
+
+
+def test_realtime_priority_is_asked_for_reported_and_given_back(tmp_path):
+    import os
+
+    run = tmp_path / "prio"
+    assert main(["train", "--env", "dot-reacher-easy", "--time-limit", "20", "--hidden", "16,16",
+                 "--warmup", "100", "--steps", "60", "--threads", "1", "--quiet", "--realtime",
+                 "--dt", "0.002", "--run-dir", str(run)]) == 0
+    scheduler = json.loads((run / "summary.json").read_text())["timing"]["scheduler"]
+    assert scheduler == "fifo" or scheduler.startswith("normal (")
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER  # this (test) thread got it back
+    assert main(["train", "--env", "dot-reacher-easy", "--time-limit", "20", "--hidden", "16,16",
+                 "--warmup", "100", "--steps", "60", "--threads", "1", "--quiet", "--realtime",
+                 "--dt", "0.002", "--no-realtime-priority", "--run-dir", str(tmp_path / "n")]) == 0
+    summary = json.loads((tmp_path / "n" / "summary.json").read_text())
+    assert summary["timing"]["scheduler"] == "normal"

@@ -45,7 +45,14 @@ import torch
 from mintime.config import TrainConfig
 from mintime.errors import UserError
 from mintime.loop import METRIC_KEYS, Trainer, TrainingDiverged, make_learner, resolve_device, seeds
-from mintime.realtime import TIMING_COLUMNS, Rate, Tick, TimingStats
+from mintime.realtime import (
+    TIMING_COLUMNS,
+    Rate,
+    Tick,
+    TimingStats,
+    release_realtime_priority,
+    request_realtime_priority,
+)
 
 #: Seconds the actor waits for the learner's state at a checkpoint before declaring it dead.
 STATE_TIMEOUT = 300.0
@@ -120,6 +127,7 @@ class RealtimeTrainer(Trainer):
         self.timing = TimingStats(config.dt if clock else None)
         self._cycles = 0
         self._last_overrun_report = -math.inf
+        self.scheduler = "normal"  # the control thread's: "fifo" with --realtime-priority
 
     # -- logs and state ---------------------------------------------------------------------
     def _open_logs(self, offsets: dict[str, int] | None) -> None:
@@ -137,14 +145,21 @@ class RealtimeTrainer(Trainer):
         self.timing_log.close()
 
     def train(self, resume_state: dict[str, Any] | None = None, resuming: bool = False) -> int:
-        if self.rate is not None:
-            self.rate.restart()  # a resumed run's clock starts on its first cycle
+        if self.rate is not None or self.task_paced:
+            if self.rate is not None:
+                self.rate.restart()  # a resumed run's clock starts on its first cycle
             # A full garbage collection walks every object (torch's and gymnasium's modules
             # included: tens of ms). Objects alive now are frozen out of it, so a collection
             # in the loop only walks what the loop allocated.
             gc.collect()
             gc.freeze()
-        return super().train(resume_state, resuming)
+            if self.config.realtime_priority:
+                self.scheduler = request_realtime_priority()
+        try:
+            return super().train(resume_state, resuming)
+        finally:
+            if self.scheduler == "fifo":
+                release_realtime_priority()
 
     def summary(self) -> dict[str, Any]:
         out = super().summary()
@@ -152,6 +167,7 @@ class RealtimeTrainer(Trainer):
         out["realtime"] = self.config.realtime
         out["action_repeat"] = self.config.action_repeat
         out["timing"] = self.timing.summary()  # this session: since the start or the resume
+        out["timing"]["scheduler"] = self.scheduler
         if self.task_paced:  # the task's own clock counted its late command cycles
             out["timing"]["task_overruns"] = int(self.env.unwrapped.overruns)
         return out

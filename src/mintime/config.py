@@ -96,6 +96,9 @@ class TrainConfig(SACConfig):
     #: Run each control cycle at a fixed period dt (seconds), with over-runs counted.
     realtime: bool = False
     dt: float = 0.04
+    #: Real time: run the control thread under SCHED_FIFO where the system allows it (root,
+    #: CAP_SYS_NICE or an rtprio limit), else as a normal process; the summary says which.
+    realtime_priority: bool = True
     #: Env steps per control cycle, all with the cycle's action (one transition per cycle).
     action_repeat: int = 1
     #: Async mode: the learner's cap on updates per transition (0.5: one every 2 env steps).

@@ -25,6 +25,41 @@ OVERRUN_TOLERANCE = 0.001
 #: How long before a cycle the loop stops sleeping and starts busy-waiting.
 SPIN_SECONDS = 0.002
 TIMING_COLUMNS = ("step", "scheduled", "actual", "latency")
+#: SCHED_FIFO priority asked for the control thread (1..99; low: above every normal process,
+#: below the kernel's own real-time threads).
+REALTIME_PRIORITY = 10
+
+
+def request_realtime_priority(priority: int = REALTIME_PRIORITY) -> str:
+    """Run the calling thread under SCHED_FIFO, so that no ordinary process (a learner, a
+    compiler, a browser) can delay a cycle's start; processes it starts later do not inherit
+    it. Returns "fifo", or "normal" with the reason when the system does not allow it (it
+    needs root or CAP_SYS_NICE / an rtprio limit): then the loop runs as before.
+
+    On this project's 2-core VM it halved the over-runs in one comparison (async SAC learning
+    next to it, dt 10 ms, 2,960 cycles: 6 against 12-22); the rest is the VM's own jitter (a
+    bare spin loop sees gaps of 1-2.5 ms a few times in 10 s). See docs/realtime.md.
+    """
+    import os
+
+    policy = getattr(os, "SCHED_FIFO", None)
+    if policy is None:
+        return "normal (no SCHED_FIFO on this system)"
+    try:
+        os.sched_setscheduler(0, policy | getattr(os, "SCHED_RESET_ON_FORK", 0),
+                              os.sched_param(priority))
+    except OSError as error:
+        return f"normal ({error.strerror}: SCHED_FIFO needs root or an rtprio limit)"
+    return "fifo"
+
+
+def release_realtime_priority() -> None:
+    """Back to the normal scheduler (at the end of a real-time run)."""
+    import contextlib
+    import os
+
+    with contextlib.suppress(AttributeError, OSError):
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
 
 
 @dataclass(frozen=True)
