@@ -66,7 +66,7 @@ from mintime.robots.camera import make_camera
 from mintime.robots.create2_sim import ROOM_SIDE
 from mintime.robots.device import RobotSafetyStop, RobotState
 from mintime.robots.safety import WATCHDOG_CYCLES, SafeDevice, SafetyLimits
-from mintime.robots.task import MaskGoalTest, RobotTask
+from mintime.robots.task import MaskGoalTest, RobotTask, TaskOptions
 from mintime.values import number
 
 logger = logging.getLogger("mintime.robots")
@@ -535,19 +535,12 @@ def _one_line(error: BaseException) -> str:
 
 def make(**options: Any) -> RobotTask:
     """Create-Reacher as a RobotTask (options: `OPTIONS`; an unknown one is a UserError)."""
-    unknown = sorted(set(options) - set(OPTIONS))
-    if unknown:
-        raise UserError(f"create-reacher takes no option {unknown[0]!r}; options: "
-                        f"{', '.join(OPTIONS)}")
-    o = {**OPTIONS, **options}
+    o = TaskOptions("create-reacher", OPTIONS, options)
     from mintime.envs.visual import image_size_option
     from mintime.robots import create2_sim
 
-    dt = number("dt", o["dt"])
-    realtime = (str(o["robot"]).strip() != "sim" if o["realtime"] is None
-                else bool(o["realtime"]))
+    dt, realtime, robot = o.dt, o.realtime, o.robot
     size = image_size_option(o["image_size"])
-    robot = str(o["robot"]).strip()
     sim: create2_sim.SimulatedCreate2 | None = None
     started_sim = False
     if robot == "sim":

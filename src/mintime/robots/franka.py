@@ -67,9 +67,9 @@ from mintime.robots.camera import make_camera
 from mintime.robots.device import RobotState, check_velocity
 from mintime.robots.safety import WATCHDOG_CYCLES, SafeDevice, SafetyLimits, WorkspaceBox
 from mintime.robots.sim_devices import BeanBag, SimulatedPanda
-from mintime.robots.task import MaskGoalTest, RobotTask
+from mintime.robots.task import MaskGoalTest, RobotTask, TaskOptions
 from mintime.robots.ur5 import braking_limits, worst_on_path
-from mintime.values import integer, number
+from mintime.values import number
 
 #: Table 2: 150 steps (6 s at 25 Hz).
 TIME_LIMIT = 150
@@ -315,23 +315,14 @@ class PromptTarget:
 
 def make(**options: Any) -> RobotTask:
     """Franka-VisualReacher as a RobotTask (options: `OPTIONS`; an unknown one is a UserError)."""
-    unknown = sorted(set(options) - set(OPTIONS))
-    if unknown:
-        raise UserError(f"franka-visual-reacher takes no option {unknown[0]!r}; options: "
-                        f"{', '.join(OPTIONS)}")
-    o = {**OPTIONS, **options}
-    dt = number("dt", o["dt"])
-    repeat = integer("action_repeat", o["action_repeat"], 1)
-    cycle = dt / repeat
-    realtime = (str(o["robot"]).strip() != "sim" if o["realtime"] is None
-                else bool(o["realtime"]))
-    sim = str(o["robot"]).strip() == "sim"
+    o = TaskOptions("franka-visual-reacher", OPTIONS, options)
+    dt, repeat, cycle, realtime, sim = o.dt, o.action_repeat, o.cycle, o.realtime, o.sim
     auto_recover = sim if o["auto_recover"] is None else bool(o["auto_recover"])
     from mintime.envs.visual import image_size_option
 
     size = image_size_option(o["image_size"])
     world = SimulatedPanda(HOME, cycle=cycle, image_size=size) if sim else None
-    device = FrankaDevice(str(o["robot"]).strip(),
+    device = FrankaDevice(o.robot,
                           connect_sdk=simulated_sdk(world) if world is not None else None,
                           speed_max=o["speed_max"], acceleration=o["acceleration"],
                           cycle=cycle, auto_recover=auto_recover)

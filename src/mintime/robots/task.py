@@ -54,6 +54,7 @@ import numpy as np
 from mintime.envs.base import GoalEnv, check_action, keep_goal_requested, unknown_goal_parameter
 from mintime.envs.image_goals import ColourRange, MaskGoal, a3_reward, check_fraction
 from mintime.envs.visual import FrameStack, image_size_option, latest_frame
+from mintime.errors import UserError
 from mintime.realtime import Rate
 from mintime.robots.camera import Camera, Frame
 from mintime.robots.device import Device, RobotSafetyStop, RobotState
@@ -393,3 +394,34 @@ class RobotTask(GoalEnv):
         if "target" in state and self.target is not None and hasattr(self.target, "set_state"):
             self.target.set_state(state["target"])
         self.needs_reset = True
+
+
+# -- the options every robot task's make() takes ---------------------------------------------
+class TaskOptions:
+    """A robot task's options, checked, with the values every task derives from them:
+
+    - ``robot``: "sim" (the simulated device) or the real robot's address;
+    - ``dt``: the control period (s); ``action_repeat`` (1 when the task has no such option)
+      and ``cycle = dt / action_repeat``, the period of one command;
+    - ``realtime``: the option, or when None: on for a real robot, off for "sim" (which runs
+      on simulated time);
+    - ``values``: every option, defaults filled in (`task_options[name]` reads one).
+    """
+
+    def __init__(self, task: str, defaults: dict[str, Any], given: dict[str, Any]) -> None:
+        unknown = sorted(set(given) - set(defaults))
+        if unknown:
+            raise UserError(f"{task} takes no option {unknown[0]!r}; options: "
+                            f"{', '.join(defaults)}")
+        self.values = {**defaults, **given}
+        self.robot = str(self.values["robot"]).strip()
+        self.sim = self.robot == "sim"
+        self.dt = number("dt", self.values["dt"])
+        self.action_repeat = (integer("action_repeat", self.values["action_repeat"], 1)
+                              if "action_repeat" in self.values else 1)
+        self.cycle = self.dt / self.action_repeat
+        realtime = self.values["realtime"]
+        self.realtime = not self.sim if realtime is None else bool(realtime)
+
+    def __getitem__(self, name: str) -> Any:
+        return self.values[name]

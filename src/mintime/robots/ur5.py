@@ -64,8 +64,8 @@ from mintime.robots.camera import make_camera
 from mintime.robots.device import RobotState, check_velocity
 from mintime.robots.safety import WATCHDOG_CYCLES, SafeDevice, SafetyLimits, WorkspaceBox
 from mintime.robots.sim_devices import SimulatedUR5
-from mintime.robots.task import MaskGoalTest, RobotTask
-from mintime.values import integer, number
+from mintime.robots.task import MaskGoalTest, RobotTask, TaskOptions
+from mintime.values import number
 
 #: Table 2: the min-time time limit, 150 steps (6 s at 25 Hz).
 TIME_LIMIT = 150
@@ -411,23 +411,14 @@ class ScreenTarget:
 
 def make(**options: Any) -> RobotTask:
     """UR5-VisualReacher as a RobotTask (options: `OPTIONS`; an unknown one is a UserError)."""
-    unknown = sorted(set(options) - set(OPTIONS))
-    if unknown:
-        raise UserError(f"ur5-visual-reacher takes no option {unknown[0]!r}; options: "
-                        f"{', '.join(OPTIONS)}")
-    o = {**OPTIONS, **options}
-    dt = number("dt", o["dt"])
-    repeat = integer("action_repeat", o["action_repeat"], 1)
-    cycle = dt / repeat
-    realtime = (str(o["robot"]).strip() != "sim" if o["realtime"] is None
-                else bool(o["realtime"]))
-    sim = str(o["robot"]).strip() == "sim"
+    o = TaskOptions("ur5-visual-reacher", OPTIONS, options)
+    dt, repeat, cycle, realtime, sim = o.dt, o.action_repeat, o.cycle, o.realtime, o.sim
     auto_unlock = sim if o["auto_unlock"] is None else bool(o["auto_unlock"])
     from mintime.envs.visual import image_size_option
 
     size = image_size_option(o["image_size"])
     world = SimulatedUR5(HOME, cycle=cycle, image_size=size) if sim else None
-    device = UR5Device(str(o["robot"]).strip(),
+    device = UR5Device(o.robot,
                        connect_sdk=simulated_sdk(world) if world is not None else None,
                        speed_max=o["speed_max"], acceleration=o["acceleration"], cycle=cycle,
                        auto_unlock=auto_unlock)

@@ -62,8 +62,8 @@ from mintime.robots.camera import CameraTimeout, Frame, make_camera
 from mintime.robots.device import RobotState, check_velocity
 from mintime.robots.safety import WATCHDOG_CYCLES, SafeDevice, SafetyLimits
 from mintime.robots.sim_devices import VECTOR_TRACK, SimulatedVector
-from mintime.robots.task import RobotTask
-from mintime.values import integer, number
+from mintime.robots.task import RobotTask, TaskOptions
+from mintime.values import number
 
 #: Table 2: 300 steps (30 s at 10 Hz).
 TIME_LIMIT = 300
@@ -309,22 +309,13 @@ class ChargerGoalTest:
 def make(**options: Any) -> RobotTask:
     """Vector-ChargerDetector as a RobotTask (options: `OPTIONS`; an unknown one is a
     UserError)."""
-    unknown = sorted(set(options) - set(OPTIONS))
-    if unknown:
-        raise UserError(f"vector-charger-detector takes no option {unknown[0]!r}; options: "
-                        f"{', '.join(OPTIONS)}")
-    o = {**OPTIONS, **options}
-    dt = number("dt", o["dt"])
-    repeat = integer("action_repeat", o["action_repeat"], 1)
-    cycle = dt / repeat
-    realtime = (str(o["robot"]).strip() != "sim" if o["realtime"] is None
-                else bool(o["realtime"]))
-    sim = str(o["robot"]).strip() == "sim"
+    o = TaskOptions("vector-charger-detector", OPTIONS, options)
+    dt, repeat, cycle, realtime, sim = o.dt, o.action_repeat, o.cycle, o.realtime, o.sim
     from mintime.envs.visual import image_size_option
 
     size = image_size_option(o["image_size"])
     world = SimulatedVector(cycle=cycle, image_size=size) if sim else None
-    device = VectorDevice(str(o["robot"]).strip(),
+    device = VectorDevice(o.robot,
                           connect_sdk=simulated_sdk(world) if world is not None else None,
                           speed_max=o["speed_max"], backoff=o["backoff"])
     limits = SafetyLimits(device.speed_max, number("acceleration", o["acceleration"]), cycle)
