@@ -61,14 +61,13 @@ from typing import Any
 
 import numpy as np
 
-from mintime.envs.image_goals import FRANKA_VISUAL_REACHER_FRACTION, RED_HSV
+from mintime.envs.image_goals import FRANKA_VISUAL_REACHER_FRACTION
 from mintime.errors import UserError
-from mintime.robots.camera import make_camera
 from mintime.robots.device import RobotState, check_velocity
-from mintime.robots.safety import WATCHDOG_CYCLES, SafeDevice, SafetyLimits, WorkspaceBox
+from mintime.robots.safety import WorkspaceBox
 from mintime.robots.sim_devices import BeanBag, SimulatedPanda
-from mintime.robots.task import MaskGoalTest, RobotTask, TaskOptions
-from mintime.robots.ur5 import braking_limits, worst_on_path
+from mintime.robots.task import RobotTask, TaskOptions
+from mintime.robots.ur5 import arm_task, braking_limits, worst_on_path
 from mintime.values import number
 
 #: Table 2: 150 steps (6 s at 25 Hz).
@@ -316,7 +315,7 @@ class PromptTarget:
 def make(**options: Any) -> RobotTask:
     """Franka-VisualReacher as a RobotTask (options: `OPTIONS`; an unknown one is a UserError)."""
     o = TaskOptions("franka-visual-reacher", OPTIONS, options)
-    dt, repeat, cycle, realtime, sim = o.dt, o.action_repeat, o.cycle, o.realtime, o.sim
+    cycle, sim = o.cycle, o.sim
     auto_recover = sim if o["auto_recover"] is None else bool(o["auto_recover"])
     from mintime.envs.visual import image_size_option
 
@@ -326,22 +325,7 @@ def make(**options: Any) -> RobotTask:
                           connect_sdk=simulated_sdk(world) if world is not None else None,
                           speed_max=o["speed_max"], acceleration=o["acceleration"],
                           cycle=cycle, auto_recover=auto_recover)
-    limits = SafetyLimits(device.speed_max, device.acceleration, cycle)
-    box = None
-    if o["workspace"]:
-        box = WorkspaceBox(np.add(WORKSPACE_LOW, BOX_MARGIN),
-                           np.subtract(WORKSPACE_HIGH, BOX_MARGIN), device.predict)
-        device.workspace = box
-    safe = SafeDevice(device, limits, box=box, dt=cycle,
-                      watchdog_cycles=WATCHDOG_CYCLES if realtime else 0)
-    if world is not None and o["camera"] == "sim":
-        camera = make_camera("sim", None, o["crop"], render=world.render)
-    else:
-        camera = make_camera(o["camera"], size, o["crop"])
+    box = np.add(WORKSPACE_LOW, BOX_MARGIN), np.subtract(WORKSPACE_HIGH, BOX_MARGIN)
     target = BagTarget(world.bag) if world is not None else PromptTarget()
-    goal = MaskGoalTest(RED_HSV, o["goal_fraction"], distance="a3")
-    return RobotTask(safe, camera, goal, dt=dt, image_size=size,
-                     frame_stack=o["frame_stack"], action_repeat=repeat, realtime=realtime,
-                     target=target, previous_action=bool(o["previous_action"]),
-                     seed=o["seed"])
+    return arm_task(o, device, world, size, box if o["workspace"] else None, target)
 

@@ -412,7 +412,7 @@ class ScreenTarget:
 def make(**options: Any) -> RobotTask:
     """UR5-VisualReacher as a RobotTask (options: `OPTIONS`; an unknown one is a UserError)."""
     o = TaskOptions("ur5-visual-reacher", OPTIONS, options)
-    dt, repeat, cycle, realtime, sim = o.dt, o.action_repeat, o.cycle, o.realtime, o.sim
+    cycle, sim = o.cycle, o.sim
     auto_unlock = sim if o["auto_unlock"] is None else bool(o["auto_unlock"])
     from mintime.envs.visual import image_size_option
 
@@ -422,21 +422,29 @@ def make(**options: Any) -> RobotTask:
                        connect_sdk=simulated_sdk(world) if world is not None else None,
                        speed_max=o["speed_max"], acceleration=o["acceleration"], cycle=cycle,
                        auto_unlock=auto_unlock)
-    limits = SafetyLimits(device.speed_max, device.acceleration, cycle)
+    box = np.add(WORKSPACE_LOW, BOX_MARGIN), np.subtract(WORKSPACE_HIGH, BOX_MARGIN)
+    target = SimTarget(world) if world is not None else ScreenTarget()
+    return arm_task(o, device, world, size, box if o["workspace"] else None, target)
+
+
+def arm_task(o: TaskOptions, device: Any, world: Any, size: tuple[int, int],
+             workspace: tuple[np.ndarray, np.ndarray] | None, target: Any) -> RobotTask:
+    """The visual reacher of an arm (UR5, Franka): its device behind the safety layer (the
+    joint limits, the workspace box predicted by the device, the watchdog in real time), the
+    wrist camera (the simulation's, or `camera`), the red mask goal with A.3's image reward."""
+    limits = SafetyLimits(device.speed_max, device.acceleration, o.cycle)
     box = None
-    if o["workspace"]:
-        box = WorkspaceBox(np.add(WORKSPACE_LOW, BOX_MARGIN),
-                           np.subtract(WORKSPACE_HIGH, BOX_MARGIN), device.predict)
+    if workspace is not None:
+        box = WorkspaceBox(*workspace, device.predict)
         device.workspace = box
-    safe = SafeDevice(device, limits, box=box, dt=cycle,
-                      watchdog_cycles=WATCHDOG_CYCLES if realtime else 0)
+    safe = SafeDevice(device, limits, box=box, dt=o.cycle,
+                      watchdog_cycles=WATCHDOG_CYCLES if o.realtime else 0)
     if world is not None and o["camera"] == "sim":
         camera = make_camera("sim", None, o["crop"], render=world.render)
     else:
         camera = make_camera(o["camera"], size, o["crop"])
-    target = SimTarget(world) if world is not None else ScreenTarget()
     goal = MaskGoalTest(RED_HSV, o["goal_fraction"], distance="a3")
-    return RobotTask(safe, camera, goal, dt=dt, image_size=size,
-                     frame_stack=o["frame_stack"], action_repeat=repeat, realtime=realtime,
-                     target=target, previous_action=bool(o["previous_action"]),
-                     seed=o["seed"])
+    return RobotTask(safe, camera, goal, dt=o.dt, image_size=size,
+                     frame_stack=o["frame_stack"], action_repeat=o.action_repeat,
+                     realtime=o.realtime, target=target,
+                     previous_action=bool(o["previous_action"]), seed=o["seed"])
