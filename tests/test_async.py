@@ -175,5 +175,6 @@ def test_async_sac_learns_minimum_time_dot_reacher(tmp_path):
     learned = [float(r["return"]) for r in read_rows(run / "episodes.csv")][-20:]
     summary = json.loads((run / "summary.json").read_text())
     assert summary["updates"] > 1000
+    assert summary["policy_reads"] > 100, summary  # the actor acts with the learner's weights
     assert np.mean(learned) > 0.25 * np.mean(initial), (np.mean(learned), np.mean(initial),
                                                         summary)

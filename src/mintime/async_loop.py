@@ -408,6 +408,7 @@ class AsyncTrainer(RealtimeTrainer):
         self._policy = SharedPolicy(self._params)
         self._stats = torch.zeros(_STATS_SIZE, dtype=torch.float64).share_memory_()
         self._version = 0
+        self._policy_reads = 0  # new weights picked up (the summary's policy_reads)
         self._seen = (0, torch.zeros(len(METRIC_KEYS), dtype=torch.float64))
         self._learner: Any = None
 
@@ -467,7 +468,10 @@ class AsyncTrainer(RealtimeTrainer):
                                _copy(next_obs), bool(terminated)))
 
     def _between_cycles(self) -> None:
-        self._version = self._policy.read_into(self._params, self._version)
+        version = self._policy.read_into(self._params, self._version)
+        if version != self._version:
+            self._policy_reads += 1
+            self._version = version
         if self._stats[_DIVERGED] > 0:
             raise TrainingDiverged(
                 f"non-finite loss in the learner by step {self.counters.step:,} (update "
@@ -521,6 +525,9 @@ class AsyncTrainer(RealtimeTrainer):
         session_updates = updates - getattr(self, "_first_updates", 0)
         out["updates"] = updates
         out["transitions_received"] = int(self._stats[_RECEIVED])
+        # How often this session's actor took up new weights, and the last version it holds.
+        out["policy_reads"] = self._policy_reads
+        out["policy_version"] = self._version // 2
         out["learner_threads"] = learner_threads(self.config)
         out["max_updates_per_step"] = self.config.max_updates_per_step
         # This session's updates per second from the learner's first update to its last, and
