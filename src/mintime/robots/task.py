@@ -104,10 +104,13 @@ class MaskGoalTest:
     def fraction(self, value: float) -> None:
         self.goal.fraction = check_fraction(value)
 
-    def __call__(self, image: np.ndarray) -> tuple[bool, float, dict[str, float]]:
+    def measure(self, image: np.ndarray) -> tuple[np.ndarray, float, float]:
+        """The target's mask in `image`, its coverage and A.3's image reward."""
         mask = self.goal.colour.mask(image)
-        coverage = float(mask.mean())
-        reward = float(a3_reward(mask))
+        return mask, float(mask.mean()), float(a3_reward(mask))
+
+    def __call__(self, image: np.ndarray) -> tuple[bool, float, dict[str, float]]:
+        _, coverage, reward = self.measure(image)
         if self.distance == "a3":
             distance = 1.0 - reward / 4.0
         else:

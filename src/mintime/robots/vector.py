@@ -53,16 +53,13 @@ import numpy as np
 from mintime.envs.image_goals import (
     VECTOR_CHARGER_DETECTOR_FRACTION,
     ColourRange,
-    MaskGoal,
-    a3_reward,
-    check_fraction,
 )
 from mintime.errors import UserError
 from mintime.robots.camera import CameraTimeout, Frame, make_camera
 from mintime.robots.device import RobotState, check_velocity
 from mintime.robots.safety import WATCHDOG_CYCLES, SafeDevice, SafetyLimits
 from mintime.robots.sim_devices import VECTOR_TRACK, SimulatedVector
-from mintime.robots.task import RobotTask, TaskOptions
+from mintime.robots.task import MaskGoalTest, RobotTask, TaskOptions
 from mintime.values import number
 
 #: Table 2: 300 steps (30 s at 10 Hz).
@@ -272,7 +269,7 @@ class VectorCamera:
                 self.device.robot.camera.close_camera_feed()
 
 
-class ChargerGoalTest:
+class ChargerGoalTest(MaskGoalTest):
     """``goal(frame)``: the symbol's colour covers >= `fraction` of the frame and its centroid
     is within `centre_tolerance` of the vertical centre line (-1 left edge .. 1 right edge).
     Returns ``(reached, 1 - a3_reward / 4, {"mask_fraction", "image_reward",
@@ -280,21 +277,11 @@ class ChargerGoalTest:
 
     def __init__(self, colour: ColourRange, fraction: float,
                  centre_tolerance: float = CENTRE_TOLERANCE) -> None:
-        self.goal = MaskGoal(colour, fraction)
+        super().__init__(colour, fraction, distance="a3")
         self.centre_tolerance = number("centre_tolerance", centre_tolerance)
 
-    @property
-    def fraction(self) -> float:
-        return self.goal.fraction
-
-    @fraction.setter
-    def fraction(self, value: float) -> None:
-        self.goal.fraction = check_fraction(value)
-
     def __call__(self, image: np.ndarray) -> tuple[bool, float, dict[str, float]]:
-        mask = self.goal.colour.mask(image)
-        coverage = float(mask.mean())
-        reward = float(a3_reward(mask))
+        mask, coverage, reward = self.measure(image)
         width = mask.shape[1]
         if coverage > 0:
             columns = np.nonzero(mask)[1]
