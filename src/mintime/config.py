@@ -210,14 +210,9 @@ class TrainConfig(SACConfig):
 
 
 def load_config(path: str | Path) -> TrainConfig:
-    path = Path(path)
-    if not path.is_file():
-        raise UserError(f"config file not found: {path}")
-    try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as error:
-        raise UserError(f"{path}: not valid YAML ({error.__class__.__name__})") from None
-    return TrainConfig.from_dict(data or {}, source=str(path))
+    from mintime.files import read_yaml
+
+    return TrainConfig.from_dict(read_yaml(path, "config file") or {}, source=str(path))
 
 
 def dump_config(config: TrainConfig) -> str:

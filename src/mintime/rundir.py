@@ -35,23 +35,17 @@ import torch
 
 from mintime.config import TrainConfig, dump_config, load_config
 from mintime.errors import UserError
+from mintime.files import (  # noqa: F401 - re-exported for older imports
+    atomic_write_bytes,
+    atomic_write_text,
+    csv_cell,
+    read_csv,
+    write_csv,
+)
 
 CHECKPOINTS_KEPT = 2
 CHECKPOINT_FORMAT = 1
 _STEP_FILE = re.compile(r"^step_(\d+)\.pt$")
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    atomic_write_bytes(path, text.encode())
 
 
 class CsvLog:
@@ -73,7 +67,7 @@ class CsvLog:
         self._writer = csv.writer(self._file, lineterminator="\n")
 
     def write(self, row: dict[str, Any]) -> None:
-        self._writer.writerow([_cell(row.get(c)) for c in self.columns])
+        self._writer.writerow([csv_cell(row.get(c)) for c in self.columns])
         self._file.flush()
 
     def offset(self) -> int:
@@ -83,19 +77,6 @@ class CsvLog:
 
     def close(self) -> None:
         self._file.close()
-
-
-def _cell(value: Any) -> str:
-    if value is None:
-        return ""
-    if isinstance(value, float):
-        return repr(round(value, 6)) if abs(value) < 1e15 else repr(value)
-    return str(value)
-
-
-def read_csv(path: Path) -> list[dict[str, str]]:
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
 
 
 def check_writable(out: Path, folder: Path) -> None:
@@ -108,16 +89,6 @@ def check_writable(out: Path, folder: Path) -> None:
         raise UserError(f"cannot write to --out {out}: {probe} is not a directory")
     if not os.access(probe, os.W_OK | os.X_OK):
         raise UserError(f"cannot write to --out {out}: {probe} is not writable")
-
-
-def write_csv(path: Path, columns: Sequence[str], rows: Sequence[dict[str, Any]]) -> None:
-    """The whole CSV file at once, atomically."""
-    buffer = io.StringIO()
-    writer = csv.writer(buffer, lineterminator="\n")
-    writer.writerow(columns)
-    for row in rows:
-        writer.writerow([_cell(row.get(c)) for c in columns])
-    atomic_write_text(path, buffer.getvalue())
 
 
 class RunDir:

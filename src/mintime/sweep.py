@@ -128,17 +128,9 @@ class SweepResult:
 
 def load_sweep(path: str | Path) -> SweepSpec:
     """Read and check a sweep file (UserError, one line, for anything wrong with it)."""
-    path = Path(path)
-    if not path.is_file():
-        raise UserError(f"sweep file not found: {path}")
-    try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as error:
-        mark = getattr(error, "problem_mark", None)
-        where = f" at line {mark.line + 1}" if mark is not None else ""
-        raise UserError(f"{path}: not valid YAML{where} ({error.__class__.__name__})") from None
-    except (OSError, UnicodeDecodeError) as error:
-        raise UserError(f"cannot read sweep file {path}: {error}") from None
+    from mintime.files import read_yaml
+
+    data = read_yaml(path, "sweep file")
     return as_spec(data, source=str(path))
 
 

@@ -1,0 +1,82 @@
+"""Whole-file reads and writes: atomic writes, CSV tables, YAML files.
+
+Every whole-file write is atomic (a temporary file, fsync, then rename), so a crash at any
+moment leaves either the old file or the new one. Reading a user's file that is missing,
+unreadable or malformed raises `UserError` with one line naming it.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+from mintime.errors import UserError
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    atomic_write_bytes(path, text.encode())
+
+
+def csv_cell(value: Any, digits: int | None = 6) -> str:
+    """One CSV cell: None is empty; a float is rounded to `digits` decimals (None: exact)."""
+    if value is None:
+        return ""
+    if isinstance(value, float):
+        if digits is None or abs(value) >= 1e15:
+            return repr(value)
+        return repr(round(value, digits))
+    return str(value)
+
+
+def csv_text(columns: Sequence[str], rows: Iterable[dict[str, Any]],
+             digits: int | None = 6) -> str:
+    """A header and one line per row (missing keys are empty cells)."""
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(columns)
+    for row in rows:
+        writer.writerow([csv_cell(row.get(c), digits) for c in columns])
+    return buffer.getvalue()
+
+
+def write_csv(path: Path, columns: Sequence[str], rows: Iterable[dict[str, Any]],
+              digits: int | None = 6) -> None:
+    """The whole CSV file at once, atomically."""
+    atomic_write_text(path, csv_text(columns, rows, digits))
+
+
+def read_csv(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def read_yaml(path: str | Path, what: str = "file") -> Any:
+    """A YAML file's data; a UserError naming the file if it is missing, unreadable or not
+    valid YAML (with the line of the problem where YAML knows it)."""
+    import yaml
+
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"{what} not found: {path}")
+    try:
+        return yaml.safe_load(path.read_text())
+    except yaml.YAMLError as error:
+        mark = getattr(error, "problem_mark", None)
+        where = f" at line {mark.line + 1}" if mark is not None else ""
+        raise UserError(f"{path}: not valid YAML{where} ({error.__class__.__name__})") from None
+    except (OSError, UnicodeDecodeError) as error:
+        reason = getattr(error, "strerror", None) or error.__class__.__name__
+        raise UserError(f"cannot read {what} {path}: {reason}") from None
