@@ -19,7 +19,7 @@ from typing import Any
 
 import yaml
 
-from mintime.agents.sac import SACConfig
+from mintime.agents.configs import SACConfig
 from mintime.errors import UserError
 
 # Fields that record what a run decided (not settings): in config.yaml, never flags.
@@ -178,7 +178,7 @@ class TrainConfig(SACConfig):
 
     def pixel_sac_config(self) -> Any:
         """The PixelSACConfig of a pixel task: the SAC fields plus `crop_pad`."""
-        from mintime.agents.pixel_sac import PixelSACConfig
+        from mintime.agents.configs import PixelSACConfig
 
         sac = {f.name: getattr(self, f.name) for f in fields(SACConfig)}
         return PixelSACConfig(**sac, crop_pad=self.crop_pad)

@@ -32,7 +32,7 @@ import mintime
 from mintime.agents.sac import SAC
 from mintime.config import TrainConfig
 from mintime.curriculum import parse_curriculum
-from mintime.errors import UserError
+from mintime.errors import TrainingDiverged, UserError
 from mintime.evaluate import EVAL_COLUMNS, cross_evaluate, run_limits
 from mintime.plots import learning_curve
 from mintime.progress import ProgressBar
@@ -77,10 +77,6 @@ def make_learner(config: TrainConfig, env: Any, seed: dict[str, int], device: to
     buffer = ReplayBuffer(space.shape, act_dim, config.buffer_size, seed=seed["buffer"],
                           device=device)
     return agent, buffer
-
-
-class TrainingDiverged(RuntimeError):
-    """A loss became NaN or infinite; the last good checkpoint is kept."""
 
 
 @dataclass

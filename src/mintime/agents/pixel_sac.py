@@ -53,9 +53,8 @@ from __future__ import annotations
 
 import copy
 import math
-import numbers
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, fields
 from typing import Any
 
 import numpy as np
@@ -63,9 +62,9 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from mintime.agents.configs import PixelSACConfig
 from mintime.agents.sac import (
     Actor,
-    SACConfig,
     TwinQ,
     _adam,
     _init_uniform_,
@@ -77,67 +76,6 @@ from mintime.agents.sac import (
 PIXELS_KEY = "pixels"
 PROPRIO_KEY = "proprio"
 PREV_ACTION_KEY = "prev_action"
-
-
-@dataclass
-class PixelSACConfig(SACConfig):
-    """Hyper-parameters of :class:`PixelSAC`: :class:`SACConfig`'s plus the encoder's.
-
-    The convolution defaults are Appendix A.2's; ``crop_pad`` and ``encoder_tau`` are this
-    implementation's choices (the paper does not give them).
-    """
-
-    # Appendix A.2: four conv layers, 32 channels, 3x3 kernels, strides 2, 2, 2, 1.
-    conv_channels: int = 32
-    conv_strides: tuple[int, ...] = (2, 2, 2, 1)
-    conv_kernel: int = 3
-    conv_padding: int = 0
-    #: The networks see the image minus ``crop_pad`` pixels on every side (random position in
-    #: updates, centre when acting).
-    crop_pad: int = 4
-    #: Append the previous action (obs key ``prev_action``) to the proprioception (robot tasks).
-    previous_action: bool = False
-    #: Polyak rate of the target encoder; None -> ``tau``.
-    encoder_tau: float | None = None
-    #: Features of s' the next action a' ~ pi(.|s') of the critic target is drawn from:
-    #: "online" (the policy's own encoder) or "target" (the target encoder's, already computed
-    #: for Q_targ: one encoder pass fewer per update, ~20% faster on CPU).
-    next_action_encoder: str = "online"
-    #: Channels-last memory layout for the convolutions (faster on CPU and on recent GPUs).
-    channels_last: bool = True
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        self.conv_strides = tuple(self.conv_strides)
-        problems = []
-
-        def integer(x: Any) -> bool:
-            return isinstance(x, numbers.Integral) and not isinstance(x, bool)
-
-        def positive_int(x: Any) -> bool:
-            return integer(x) and x > 0
-
-        if not positive_int(self.conv_channels):
-            problems.append(f"conv_channels must be a positive int, got {self.conv_channels}")
-        if not self.conv_strides or not all(positive_int(s) for s in self.conv_strides):
-            problems.append(
-                f"conv_strides must be a non-empty list of positive ints, got {self.conv_strides}"
-            )
-        else:
-            self.conv_strides = tuple(int(s) for s in self.conv_strides)
-        if not positive_int(self.conv_kernel):
-            problems.append(f"conv_kernel must be a positive int, got {self.conv_kernel}")
-        for name in ("conv_padding", "crop_pad"):
-            value = getattr(self, name)
-            if not integer(value) or value < 0:
-                problems.append(f"{name} must be an int >= 0, got {value}")
-        if self.encoder_tau is not None and not 0 < self.encoder_tau <= 1:
-            problems.append(f"encoder_tau must be in (0, 1] or None, got {self.encoder_tau}")
-        if self.next_action_encoder not in ("online", "target"):
-            value = self.next_action_encoder
-            problems.append(f"next_action_encoder must be 'online' or 'target', got {value!r}")
-        if problems:
-            raise ValueError("invalid PixelSACConfig: " + "; ".join(problems))
 
 
 # ------------------------------------------------------------------------------------- crops

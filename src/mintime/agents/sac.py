@@ -41,15 +41,16 @@ from __future__ import annotations
 import copy
 import itertools
 import math
-import numbers
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, fields
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
+
+from mintime.agents.configs import SACConfig
 
 if TYPE_CHECKING:
     from mintime.replay import Batch
@@ -63,52 +64,6 @@ _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 _LOG_2 = math.log(2.0)
 
 Layers = Sequence[tuple[torch.Tensor, torch.Tensor]]
-
-
-@dataclass
-class SACConfig:
-    """Hyper-parameters of :class:`SAC`.
-
-    Defaults are the paper's (Appendix A.1, "Choice of Hyper-parameters"); tau and the target
-    entropy are SAC's usual values, which the paper does not list.
-    """
-
-    hidden: tuple[int, ...] = (512, 512)
-    actor_lr: float = 3e-4
-    critic_lr: float = 3e-4
-    alpha_lr: float = 3e-4
-    betas: tuple[float, float] = (0.9, 0.999)
-    gamma: float = 0.99
-    tau: float = 0.005
-    init_temperature: float = 0.1
-    target_entropy: float | None = None  # None -> -act_dim
-    compile: bool = False  # torch.compile the update (off by default; see SAC docstring)
-
-    def __post_init__(self) -> None:
-        # Accept lists (a config read back from YAML) but keep the dataclass hashable/comparable.
-        self.hidden = tuple(self.hidden)
-        self.betas = tuple(self.betas)  # type: ignore[assignment]
-        problems = []
-        ints = all(isinstance(h, numbers.Integral) and not isinstance(h, bool) for h in self.hidden)
-        if not self.hidden or not ints or any(h <= 0 for h in self.hidden):
-            problems.append(f"hidden must be a non-empty list of positive ints, got {self.hidden}")
-        else:
-            self.hidden = tuple(int(h) for h in self.hidden)
-        for name in ("actor_lr", "critic_lr", "alpha_lr"):
-            if not getattr(self, name) > 0:  # `not >` also rejects NaN
-                problems.append(f"{name} must be > 0, got {getattr(self, name)}")
-        if len(self.betas) != 2 or not all(0 <= b < 1 for b in self.betas):
-            problems.append(f"betas must be two numbers in [0, 1), got {self.betas}")
-        if not 0 < self.gamma <= 1:
-            problems.append(f"gamma must be in (0, 1], got {self.gamma}")
-        if not 0 < self.tau <= 1:
-            problems.append(f"tau must be in (0, 1], got {self.tau}")
-        if not self.init_temperature > 0:
-            problems.append(f"init_temperature must be > 0, got {self.init_temperature}")
-        if self.target_entropy is not None and not math.isfinite(self.target_entropy):
-            problems.append(f"target_entropy must be finite or None, got {self.target_entropy}")
-        if problems:
-            raise ValueError("invalid SACConfig: " + "; ".join(problems))
 
 
 # ------------------------------------------------------------------------------------- networks
