@@ -1,7 +1,13 @@
 """The `mintime` command line.
 
-Every sub-command lives in `COMMANDS`; a user error (unknown env, bad number, missing or
-corrupt file) ends in one line on stderr and exit status 2. Bugs raise.
+Every sub-command lives in `_commands()`. How a command ends (`main`, the one place):
+
+- a `UserError` (unknown env, bad number, corrupt file), a `TransportError` (a peer refused or
+  lost) or a missing / unreadable path the user named: one line on stderr, exit status 2;
+- `TrainingDiverged`: one line naming the step, exit status 1;
+- anything else is a bug: its traceback, exit status 1.
+
+`main` is also where process-wide state is set before a command runs (`MUJOCO_GL`).
 """
 
 from __future__ import annotations
@@ -15,7 +21,12 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import mintime
-from mintime.errors import UserError
+from mintime.errors import TrainingDiverged, UserError
+from mintime.runtime import one_line
+
+#: OS errors on a path the user gave (`--config DIR`, `--out` on a missing disk): the user's
+#: to fix. Others (a full disk, a broken pipe, a socket) are not caught: they show a traceback.
+USER_PATH_ERRORS = (FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError)
 
 
 def _envs_command(args: argparse.Namespace) -> int:
@@ -56,49 +67,42 @@ def _train_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", metavar="RUN_DIR",
                         help="continue this run from its newest valid checkpoint")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
-    parser.add_argument("--token", metavar="SECRET",
-                        help="--mode remote-local / remote: the shared token (default: the "
-                             "MINTIME_TOKEN environment variable; never written to the run)")
-    add_config_flags(parser)
+    groups = add_config_flags(parser)
+    groups["remote"].add_argument(
+        "--token", metavar="SECRET",
+        help="--mode remote-local / remote: the shared token [default: the MINTIME_TOKEN "
+             "environment variable; never written to the run]")
 
 
 def _train_command(args: argparse.Namespace) -> int:
     from mintime.config import TrainConfig, flag_values, load_config
-    from mintime.loop import TrainingDiverged, check_task, resume, train
-    from mintime.remote.wire import TransportError
+    from mintime.loop import check_task, resume, train
     from mintime.rundir import RunDir
 
     flags = flag_values(args)
     token = args.token or os.environ.get("MINTIME_TOKEN") or None
-    try:
-        if args.resume:
-            refused = ["--" + name.replace("_", "-") for name in sorted(set(flags) - {"steps"})]
-            refused = ["--config"] * bool(args.config) + ["--run-dir"] * bool(args.run_dir) \
-                + refused
-            if refused:
-                raise UserError(f"--resume continues a run as configured; only --steps may "
-                                f"change (got {', '.join(refused)})")
-            # The new budget is checked as any config value is.
-            steps = (TrainConfig.from_dict({"steps": flags["steps"]}, "--steps").steps
-                     if "steps" in flags else None)
-            if RunDir.open(args.resume).config().mode in ("remote-local", "remote"):
-                _check_token(token)
-            status = resume(args.resume, steps=steps, quiet=args.quiet, token=token)
-            run_dir = Path(args.resume)
-        else:
-            base = load_config(args.config).to_dict() if args.config else {}
-            config = TrainConfig.from_dict({**base, **flags}, source="flags")
-            if config.mode in ("remote-local", "remote"):
-                _check_token(token)
-            check_task(config)  # before the run directory is created
-            run_dir = Path(args.run_dir or _default_run_dir(config))
-            status = train(config, run_dir, quiet=args.quiet, token=token)
-    except TrainingDiverged as error:
-        print(f"mintime train: {error}", file=sys.stderr)
-        return 1
-    except TransportError as error:  # e.g. a learner restarted without --resume
-        print(f"mintime train: error: {error}", file=sys.stderr)
-        return 2
+    if args.resume:
+        refused = ["--" + name.replace("_", "-") for name in sorted(set(flags) - {"steps"})]
+        refused = ["--config"] * bool(args.config) + ["--run-dir"] * bool(args.run_dir) \
+            + refused
+        if refused:
+            raise UserError(f"--resume continues a run as configured; only --steps may "
+                            f"change (got {', '.join(refused)})")
+        # The new budget is checked as any config value is.
+        steps = (TrainConfig.from_dict({"steps": flags["steps"]}, "--steps").steps
+                 if "steps" in flags else None)
+        if RunDir.open(args.resume).config().mode in ("remote-local", "remote"):
+            _check_token(token)
+        status = resume(args.resume, steps=steps, quiet=args.quiet, token=token)
+        run_dir = Path(args.resume)
+    else:
+        base = load_config(args.config).to_dict() if args.config else {}
+        config = TrainConfig.from_dict({**base, **flags}, source="flags")
+        if config.mode in ("remote-local", "remote"):
+            _check_token(token)
+        check_task(config)  # before the run directory is created
+        run_dir = Path(args.run_dir or _default_run_dir(config))
+        status = train(config, run_dir, quiet=args.quiet, token=token)
     if status == 0 and (run_dir / "summary.json").is_file():
         _print_summary(run_dir)
     return status
@@ -205,16 +209,33 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run one command; its exit status (see the module docstring for how errors end)."""
+    # Headless MuJoCo rendering (EGL), set before any command imports dm_control; a caller's
+    # own choice (osmesa, glfw) stands.
+    os.environ.setdefault("MUJOCO_GL", "egl")
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()
         return 0
+    from mintime.remote.wire import TransportError
+
+    def fail(message: str, status: int) -> int:
+        print(f"mintime {args.command}: {message}", file=sys.stderr)
+        return status
+
     try:
         return int(args.handler(args) or 0)
-    except (UserError, ValueError, FileNotFoundError) as error:
-        print(f"mintime {args.command}: error: {error}", file=sys.stderr)
-        return 2
+    except UserError as error:
+        return fail(f"error: {one_line(error)}", 2)
+    except TransportError as error:  # e.g. a learner restarted without --resume
+        return fail(f"error: {one_line(error)}", 2)
+    except USER_PATH_ERRORS as error:
+        if error.filename is None:  # not about a path: not known to be the user's
+            raise
+        return fail(f"error: {error.filename}: {error.strerror or one_line(error)}", 2)
+    except TrainingDiverged as error:  # the last good checkpoint is kept
+        return fail(one_line(error), 1)
 
 
 if __name__ == "__main__":

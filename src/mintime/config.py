@@ -1,19 +1,27 @@
-"""The training configuration: one typed dataclass, its YAML file and its CLI flags.
+"""The training configuration: one typed dataclass, its YAML file, its CLI flags and its docs.
 
-`TrainConfig` extends the agent's hyper-parameters (`SACConfig`, Appendix A.1) with the task and
-the run's schedule. Every field is a flag of `mintime train` (`--field-name`), generated from the
-dataclass, and a key of `config.yaml`, which round-trips: `mintime train --config
-runs/NAME/config.yaml --run-dir other` repeats a run. Precedence: defaults < `--config` file <
-flags.
+`TrainConfig` holds the agent's hyper-parameters as a field (`sac`, a torch-free `SACConfig`,
+Appendix A.1) beside the task and the run's schedule. Each field is declared once with its
+`Option`: a one-line help in the paper's words, its flag group, where the paper gives it, its
+choices and its bound (`option(...)` on TrainConfig's fields; `SAC_OPTIONS` for SACConfig's,
+which lives with the agents). From that one declaration come the flags of `mintime train`
+(`--field-name`, grouped), the checks of the choices and bounds, and the field list of
+docs/training.md (`python -m mintime.config --markdown docs/training.md` rewrites it).
+
+`config.yaml` is one flat mapping of every field (the SAC keys first) and round-trips:
+`mintime train --config runs/NAME/config.yaml --run-dir other` repeats a run. Precedence:
+defaults < `--config` file < flags. Reading it needs neither torch nor an env.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
+import re
 import types
 import typing
-from dataclasses import dataclass, field, fields
+from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -21,14 +29,25 @@ import yaml
 
 from mintime.agents.configs import SACConfig
 from mintime.errors import UserError
+from mintime.values import coerce, parse_env_kwargs, parse_value
 
-# Fields that record what a run decided (not settings): in config.yaml, never flags.
-RECORD_FIELDS = ("auto_time_limit",)
+#: The flag groups of `mintime train --help` and of docs/training.md, in order.
+GROUPS = {
+    "task": "the task: env, formulation (Table 1) and its time limit",
+    "SAC": "Soft Actor-Critic's hyper-parameters (Appendix A.1; pixel tasks: Appendix A.2)",
+    "schedule": "the run's budget, updates, seed and compute",
+    "logging and checkpoints": "what the run writes into its directory, and how often",
+    "real time": "real-time learning (Sec. 6, docs/realtime.md)",
+    "remote": "ReLoD's remote-local and remote modes (docs/remote.md)",
+    "hit diagnostic": "--time-limit auto: the initial-policy target-hit diagnostic (Sec. 5)",
+}
 
-# Config fields that only apply to some formulations; the others ignore them.
-#: The training loops of `--mode` (issue 7; ReLoD's local, remote-local and remote only).
+#: The training loops of `--mode` (ReLoD's local, remote-local and remote only; eval).
 MODES = ("sync", "async", "remote-local", "remote", "eval")
+#: The task formulations of Table 1 (`mintime.formulations.FORMULATIONS` implements them).
+FORMULATIONS = ("guiding", "contact", "min-time")
 
+#: Config fields that only apply to some formulations; the others ignore them.
 FORMULATION_FIELDS = {
     "min-time": ("time_limit", "reset_penalty"),
     "guiding": ("episode_length",),
@@ -36,80 +55,159 @@ FORMULATION_FIELDS = {
 }
 
 
+@dataclass(frozen=True)
+class Option:
+    """What documents and checks one config field."""
+
+    help: str  # one line, the paper's words where it has them
+    group: str  # a key of GROUPS
+    source: str | None = None  # where the paper gives it ("Appendix A.1", "Sec. 5")
+    choices: tuple[str, ...] = ()  # the values allowed; "cuda:N" stands for cuda:0, cuda:1...
+    bound: str | None = None  # "positive" or "non-negative"
+    metavar: str | None = None  # the flag's value in --help (default: from the type)
+    flag: bool = True  # False: recorded in config.yaml by the run, never a flag
+
+
+def option(default: Any = MISSING, *, factory: Any = MISSING, **meta: Any) -> Any:
+    """A dataclass field with its `Option` (keywords as Option's)."""
+    metadata = {"option": Option(**meta)}
+    if factory is not MISSING:
+        return field(default_factory=factory, metadata=metadata)
+    return field(default=default, metadata=metadata)
+
+
+_A1 = "Appendix A.1"
+_NOT_IN_PAPER = "SAC's usual value; the paper does not give it"
+#: SACConfig's fields (mintime.agents.configs), documented here with the rest of the config.
+SAC_OPTIONS = {
+    "hidden": Option("actor and critic MLP hidden sizes", "SAC", _A1, metavar="INT,INT,..."),
+    "actor_lr": Option("actor step size (Adam)", "SAC", _A1, bound="positive"),
+    "critic_lr": Option("critic step size (Adam)", "SAC", _A1, bound="positive"),
+    "alpha_lr": Option("entropy coefficient (temperature) step size (Adam)", "SAC", _A1,
+                       bound="positive"),
+    "betas": Option("Adam optimizer betas", "SAC", _A1, metavar="FLOAT,FLOAT"),
+    "gamma": Option("discount factor of the learner's targets (the task itself is "
+                    "undiscounted)", "SAC", _A1),
+    "tau": Option(f"Polyak rate of the target critics ({_NOT_IN_PAPER})", "SAC"),
+    "init_temperature": Option("initial temperature", "SAC", _A1, bound="positive"),
+    "target_entropy": Option(f"entropy target of the temperature; None: minus the action "
+                             f"dimension ({_NOT_IN_PAPER})", "SAC"),
+    "compile": Option("torch.compile the update (mintime's choice: off)", "SAC"),
+}
+#: The flag that sets the three step sizes at once (not a field).
+LR_FLAG_HELP = "sets --actor-lr, --critic-lr and --alpha-lr together"
+
+
 @dataclass
-class TrainConfig(SACConfig):
+class TrainConfig:
     """Everything that determines a training run (with the seed, its every number)."""
 
-    env: str = "reacher-easy"
-    formulation: str = "min-time"
-    #: Steps per sub-episode, or "auto": run the initial-policy target-hit diagnostic first
-    #: (Sec. 5) and use the time limit it recommends (`mintime hits`). None: the task's
-    #: default (the paper's for a robot task, else 1000), written into config.yaml.
-    time_limit: int | str | None = None
-    reset_penalty: int = 20
-    #: Guiding / contact episodes; None: the task's default (1000, a robot task's 150...).
-    episode_length: int | None = None
-    #: Env options (`--env-kwargs velocity_tolerance:None target_size:0.05`).
-    env_kwargs: dict[str, Any] = field(default_factory=dict)
-    seed: int = 0
-    #: Budget in `step`: env steps plus the reset penalty charged at each timeout.
-    steps: int = 100_000
-    # Appendix A.1: warm-up 1000 env steps, batch 256, replay buffer 100K, one update every
-    # 2 env steps.
-    warmup: int = 1000
-    batch_size: int = 256
-    buffer_size: int = 100_000
-    update_every: int = 2
-    save_every: int = 10_000
-    checkpoint_every: int = 10_000
-    log_every: int = 1000
-    #: Every this many steps, score the current policy on all three formulations of the task
-    #: (`eval.csv`); 0: never.
-    eval_every: int = 0
-    eval_episodes: int = 10
-    #: A goal-size curriculum (Sec. 6), `NAME:START-END@STEPS`, e.g. `target_size:0.05-0.015@200000`
-    #: (see `mintime.curriculum`); None: none.
-    curriculum: str | None = None
-    #: Pixel tasks (PixelSAC, Appendix A.2): pixels cropped off every side of the rendered image
-    #: (random crops in updates, the centre when acting).
-    crop_pad: int = 4
-    device: str = "auto"
-    # The diagnostic behind --time-limit auto (fewer seeds than `mintime hits`' 30).
-    hits_seeds: int = 5
-    hits_steps: int = 20_000
-    hits_time_limits: tuple[int, ...] = (1, 2, 5, 10, 25, 50, 100, 500, 1000, 5000)
-    hits_threshold: float = 10.0
-    #: Filled in by --time-limit auto: the diagnostic's recommendation (see hits/ in the run).
-    auto_time_limit: dict[str, Any] | None = None
-    #: torch intra-op threads; None keeps torch's default (the machine's cores).
-    threads: int | None = None
-    # Real-time learning (issue 7, docs/realtime.md).
-    #: sync (learner between steps), async (learner in its own process), remote-local (act
-    #: here, `mintime learner` elsewhere learns), remote (`mintime env-server` elsewhere runs
-    #: the env; actor and learner here), eval (act with --policy, no learning).
-    mode: str = "sync"
-    #: remote-local: the learner's address; remote: the env server's (tcp://HOST:PORT).
-    remote: str | None = None
-    #: remote-local: while no learner is reachable, keep acting with the last policy
-    #: (continue) or checkpoint and stop after 5 s (stop).
-    on_learner_loss: str = "continue"
-    #: Run each control cycle at a fixed period dt (seconds), with over-runs counted.
-    realtime: bool = False
-    dt: float = 0.04
-    #: Real time: run the control thread under SCHED_FIFO where the system allows it (root,
-    #: CAP_SYS_NICE or an rtprio limit), else as a normal process; the summary says which.
-    realtime_priority: bool = True
-    #: Env steps per control cycle, all with the cycle's action (one transition per cycle).
-    action_repeat: int = 1
-    #: Async mode: the learner's cap on updates per transition (0.5: one every 2 env steps).
-    max_updates_per_step: float = 0.5
-    #: Async mode: torch threads of the learner process; None: the machine's cores - 1 (>= 1).
-    learner_threads: int | None = None
-    #: Eval mode: the snapshot (snapshots/step_N.pt) to act with.
-    policy: str | None = None
+    sac: SACConfig = field(default_factory=SACConfig)
+    env: str = option("reacher-easy", group="task", metavar="ENV",
+                      help="the task (`mintime envs` lists them)")
+    formulation: str = option("min-time", group="task", source="Table 1", choices=FORMULATIONS,
+                              help="the reward and termination: guiding reward, contact "
+                                   "reward or minimum-time")
+    time_limit: int | str | None = option(
+        None, group="task", source="Sec. 5", metavar="INT|auto",
+        help="min-time: steps before a timeout resets the agent, keeping the goal (a solution "
+             "parameter, not the problem's); auto: the target-hit diagnostic picks it; None: "
+             "the task's (Table 2's for a robot task, else 1000)")
+    reset_penalty: int = option(20, group="task", source="Sec. 3",
+                                help="min-time: steps charged to the episode at each timeout "
+                                     "(the time a reset takes)")
+    episode_length: int | None = option(
+        None, group="task", source="Table 1",
+        help="guiding / contact: fixed episode length; None: the task's (1000; a robot "
+             "task's 150, Appendix A.3)")
+    env_kwargs: dict[str, Any] = option(  # noqa: RUF009 - option() is a dataclasses.field
+        factory=dict, group="task", metavar="KEY:VALUE",
+        help="env options, e.g. velocity_tolerance:None target_size:0.05 (`mintime envs`)")
+    seed: int = option(0, group="schedule",
+                       help="the one seed of the env, the networks and the sampling")
+    steps: int = option(100_000, group="schedule", bound="positive",
+                        help="budget in step: env steps plus the reset penalty of each timeout")
+    warmup: int = option(1000, group="schedule", source=_A1, bound="non-negative",
+                         help="warm-up time steps: env steps with the initial policy before "
+                              "the first update")
+    batch_size: int = option(256, group="SAC", source=_A1, bound="positive",
+                             help="mini-batch size")
+    buffer_size: int = option(100_000, group="SAC", source=_A1, bound="positive",
+                              help="replay buffer capacity (transitions)")
+    update_every: int = option(2, group="schedule", source=_A1, bound="positive",
+                               help="one update every k env steps")
+    save_every: int = option(10_000, group="logging and checkpoints", bound="positive",
+                             help="a policy snapshot (snapshots/step_N.pt) every this many steps")
+    checkpoint_every: int = option(10_000, group="logging and checkpoints", bound="positive",
+                                   help="a full checkpoint for --resume every this many steps "
+                                        "(the newest two are kept)")
+    log_every: int = option(1000, group="logging and checkpoints", bound="positive",
+                            help="a metrics.csv row every this many steps")
+    eval_every: int = option(0, group="logging and checkpoints", source="Sec. 4",
+                             bound="non-negative",
+                             help="every this many steps, the current policy's returns on all "
+                                  "three formulations of the task (eval.csv); 0: never")
+    eval_episodes: int = option(10, group="logging and checkpoints", bound="positive",
+                                help="episodes per formulation of each evaluation")
+    curriculum: str | None = option(
+        None, group="task", source="Sec. 6", metavar="NAME:START-END@STEPS",
+        help="a goal threshold moved linearly over the steps, e.g. "
+             "target_size:0.05-0.015@200000; None: none")
+    crop_pad: int = option(4, group="SAC", source="Appendix A.2", bound="non-negative",
+                           help="pixel tasks: pixels cropped off every side of the image "
+                                "(random crops in updates, the centre when acting; the margin "
+                                "is mintime's choice)")
+    device: str = option("auto", group="schedule", choices=("cpu", "cuda", "cuda:N", "auto"),
+                         help="where the networks run; auto: CUDA when available")
+    hits_seeds: int = option(5, group="hit diagnostic", source="Table 2", bound="positive",
+                             help="initial policies (seeds) measured per time limit")
+    hits_steps: int = option(20_000, group="hit diagnostic", source="Sec. 5", bound="positive",
+                             help="steps of each initial policy per time limit")
+    hits_time_limits: tuple[int, ...] = option(
+        (1, 2, 5, 10, 25, 50, 100, 500, 1000, 5000), group="hit diagnostic",
+        metavar="INT,INT,...", help="the time limits tried")
+    hits_threshold: float = option(10.0, group="hit diagnostic", source="Sec. 6",
+                                   help="target hits per hits-steps that suffice for learning")
+    auto_time_limit: dict[str, Any] | None = option(  # noqa: RUF009 - a dataclasses.field
+        None, group="hit diagnostic", flag=False, metavar="MAPPING",
+        help="written by --time-limit auto: the diagnostic's recommendation (see hits/)")
+    threads: int | None = option(None, group="schedule", bound="positive",
+                                 help="torch intra-op threads; None: torch's default (the "
+                                      "machine's cores)")
+    mode: str = option("sync", group="real time", source="Sec. 6", choices=MODES,
+                       help="where the learner runs: sync (between steps), async (its own "
+                            "process), remote-local (`mintime learner` elsewhere), remote "
+                            "(`mintime env-server` elsewhere runs the env), eval (act with "
+                            "--policy, no learning)")
+    remote: str | None = option(None, group="remote", metavar="tcp://HOST:PORT",
+                                help="remote-local: the learner's address; remote: the env "
+                                     "server's (or ipc://PATH)")
+    on_learner_loss: str = option("continue", group="remote", choices=("continue", "stop"),
+                                  help="remote-local, no learner reachable: keep acting with "
+                                       "the last policy, or checkpoint and stop after 5 s")
+    realtime: bool = option(False, group="real time",
+                            help="run each control cycle at the fixed period --dt, over-runs "
+                                 "counted")
+    dt: float = option(0.04, group="real time", source="Appendix A.3", bound="positive",
+                       help="the control cycle in seconds (the UR5 and Franka tasks' 40 ms)")
+    realtime_priority: bool = option(True, group="real time",
+                                     help="run the control thread under SCHED_FIFO where the "
+                                          "system allows it (the summary says which)")
+    action_repeat: int = option(1, group="real time", bound="positive",
+                                help="env steps per control cycle, all with its action (one "
+                                     "transition per cycle)")
+    max_updates_per_step: float = option(0.5, group="real time", bound="positive",
+                                         help="async: the learner's cap on updates per "
+                                              "transition (0.5: one every 2 env steps)")
+    learner_threads: int | None = option(None, group="real time", bound="positive",
+                                         help="async: torch threads of the learner process; "
+                                              "None: the machine's cores - 1 (>= 1)")
+    policy: str | None = option(None, group="real time", metavar="PATH",
+                                help="eval mode: the snapshot (snapshots/step_N.pt) to act with")
 
     def __post_init__(self) -> None:
-        super().__post_init__()
+        if not isinstance(self.sac, SACConfig):
+            raise TypeError(f"sac must be a SACConfig, got {type(self.sac).__name__}")
         if self.time_limit is None or self.episode_length is None:
             from mintime.envs.registry import formulation_defaults
 
@@ -119,54 +217,24 @@ class TrainConfig(SACConfig):
                 self.time_limit = defaults.get("time_limit", 1000)
             if self.episode_length is None:
                 self.episode_length = defaults.get("episode_length", 1000)
-        for name in ("steps", "batch_size", "buffer_size", "update_every", "save_every",
-                     "checkpoint_every", "log_every"):
-            if getattr(self, name) <= 0:
-                raise UserError(f"{name} must be positive, got {getattr(self, name)}")
+        for spec in config_fields():
+            if not spec.in_sac:
+                check_option(spec.name, spec.option, getattr(self, spec.name))
         if isinstance(self.time_limit, str) and self.time_limit != "auto":
             raise UserError(f"time_limit must be a positive integer or auto, got "
                             f"{self.time_limit!r}")
-        if self.hits_seeds <= 0 or self.hits_steps <= 0:
-            raise UserError("hits_seeds and hits_steps must be positive")
-        if self.eval_every < 0:
-            raise UserError(f"eval_every must be non-negative (0: no evaluation), got "
-                            f"{self.eval_every}")
         if self.curriculum is not None:
             from mintime.curriculum import parse_curriculum
 
             parse_curriculum(self.curriculum)  # a UserError naming what is wrong
-        if self.crop_pad < 0:
-            raise UserError(f"crop_pad must be non-negative, got {self.crop_pad}")
-        if self.eval_episodes <= 0:
-            raise UserError(f"eval_episodes must be positive, got {self.eval_episodes}")
-        if self.warmup < 0:
-            raise UserError(f"warmup must be non-negative, got {self.warmup}")
-        if self.device not in ("auto", "cpu", "cuda") and not self.device.startswith("cuda:"):
-            raise UserError(f"device must be cpu, cuda or auto, got {self.device!r}")
-        if self.threads is not None and self.threads <= 0:
-            raise UserError(f"threads must be positive, got {self.threads}")
-        if self.mode not in MODES:
-            raise UserError(f"unknown mode {self.mode!r}; use {', '.join(MODES)}")
         if self.mode in ("remote-local", "remote") and not self.remote:
             what = "the learner's" if self.mode == "remote-local" else "the env server's"
             raise UserError(f"--mode {self.mode} needs --remote tcp://HOST:PORT ({what} address)")
         if self.remote is not None and not str(self.remote).startswith(("tcp://", "ipc://")):
             raise UserError(f"--remote must be a tcp://HOST:PORT (or ipc://PATH) address, got "
                             f"{self.remote!r}")
-        if self.on_learner_loss not in ("continue", "stop"):
-            raise UserError(f"on_learner_loss must be continue or stop, got "
-                            f"{self.on_learner_loss!r}")
         if self.mode == "eval" and not self.policy:
             raise UserError("--mode eval needs --policy PATH (a snapshots/step_N.pt file)")
-        if not self.dt > 0:
-            raise UserError(f"dt must be positive (seconds), got {self.dt}")
-        if self.action_repeat < 1:
-            raise UserError(f"action_repeat must be at least 1, got {self.action_repeat}")
-        if not self.max_updates_per_step > 0:
-            raise UserError(f"max_updates_per_step must be positive, got "
-                            f"{self.max_updates_per_step}")
-        if self.learner_threads is not None and self.learner_threads <= 0:
-            raise UserError(f"learner_threads must be positive, got {self.learner_threads}")
 
     def env_options(self) -> dict[str, Any]:
         """The options `mintime.make` takes for this run's formulation and env."""
@@ -174,39 +242,116 @@ class TrainConfig(SACConfig):
         return {**{name: getattr(self, name) for name in own}, **self.env_kwargs}
 
     def sac_config(self) -> SACConfig:
-        return SACConfig(**{f.name: getattr(self, f.name) for f in fields(SACConfig)})
+        """The agent's hyper-parameters (a copy: the agent may keep it)."""
+        return dataclasses.replace(self.sac)
 
     def pixel_sac_config(self) -> Any:
         """The PixelSACConfig of a pixel task: the SAC fields plus `crop_pad`."""
         from mintime.agents.configs import PixelSACConfig
 
-        sac = {f.name: getattr(self, f.name) for f in fields(SACConfig)}
+        sac = {f.name: getattr(self.sac, f.name) for f in fields(SACConfig)}
         return PixelSACConfig(**sac, crop_pad=self.crop_pad)
+
+    @classmethod
+    def keys(cls) -> tuple[str, ...]:
+        """The keys of config.yaml (every field, the SAC ones flattened in), in order."""
+        return tuple(spec.name for spec in config_fields())
+
+    def replace(self, **changes: Any) -> TrainConfig:
+        """A copy with some fields changed; SAC fields by their flat names (`hidden=...`)."""
+        sac = {name: changes.pop(name) for name in list(changes) if name in SAC_OPTIONS}
+        if sac:
+            changes["sac"] = dataclasses.replace(changes.get("sac", self.sac), **sac)
+        return dataclasses.replace(self, **changes)
 
     # -- files -----------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
+        """config.yaml's flat mapping (tuples as lists)."""
         out = {}
-        for f in fields(self):
-            value = getattr(self, f.name)
-            out[f.name] = list(value) if isinstance(value, tuple) else value
+        for spec in config_fields():
+            value = getattr(self.sac if spec.in_sac else self, spec.name)
+            out[spec.name] = list(value) if isinstance(value, tuple) else value
         out["env_kwargs"] = {k: list(v) if isinstance(v, tuple) else v
                              for k, v in self.env_kwargs.items()}
         return out
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], source: str = "config") -> TrainConfig:
+        """A config from a flat mapping (config.yaml, flags), every value type-checked."""
         if not isinstance(data, dict):
             raise UserError(f"{source}: expected a mapping of config fields")
-        hints = typing.get_type_hints(cls)
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
+        specs = {spec.name: spec for spec in config_fields()}
+        unknown = sorted(set(data) - set(specs), key=str)
         if unknown:
-            raise UserError(f"{source}: unknown config field(s) {', '.join(unknown)}")
-        values = {name: _coerce(name, hints[name], value, source) for name, value in data.items()}
-        return cls(**values)
+            raise UserError(f"{source}: unknown config field(s) {', '.join(map(str, unknown))}")
+        values = {name: coerce(name, specs[name].hint, value, source)
+                  for name, value in data.items()}
+        sac = {name: values.pop(name) for name in list(values) if specs[name].in_sac}
+        return cls(sac=SACConfig(**sac), **values)
 
-    def replace(self, **changes: Any) -> TrainConfig:
-        return dataclasses.replace(self, **changes)
+
+def _sac_attribute(name: str) -> property:
+    return property(lambda self: getattr(self.sac, name),
+                    doc=f"`sac.{name}`, read-only ({SAC_OPTIONS[name].help})")
+
+
+for _name in SAC_OPTIONS:  # config.hidden reads config.sac.hidden
+    setattr(TrainConfig, _name, _sac_attribute(_name))
+
+
+# -- the declarations, flat --------------------------------------------------------------
+@dataclass(frozen=True)
+class ConfigField:
+    """One key of config.yaml: its name, type hint, declared default and Option."""
+
+    name: str
+    hint: Any
+    default: Any
+    option: Option
+    in_sac: bool  # a field of TrainConfig.sac
+
+    @property
+    def flag(self) -> str:
+        return "--" + self.name.replace("_", "-")
+
+
+@functools.cache
+def config_fields() -> tuple[ConfigField, ...]:
+    """Every key of config.yaml in file order: SACConfig's fields, then TrainConfig's own."""
+    sac_hints = typing.get_type_hints(SACConfig)
+    sac_defaults = SACConfig()
+    out = [ConfigField(f.name, sac_hints[f.name], getattr(sac_defaults, f.name),
+                       SAC_OPTIONS[f.name], True) for f in fields(SACConfig)]
+    hints = typing.get_type_hints(TrainConfig)
+    for f in fields(TrainConfig):
+        if f.name == "sac":
+            continue
+        default = f.default_factory() if f.default is MISSING else f.default  # type: ignore[misc]
+        out.append(ConfigField(f.name, hints[f.name], default, f.metadata["option"], False))
+    return tuple(out)
+
+
+#: Fields that record what a run decided (not settings): in config.yaml, never flags.
+RECORD_FIELDS = tuple(spec.name for spec in config_fields() if not spec.option.flag)
+
+
+def check_option(name: str, declared: Option, value: Any) -> None:
+    """A UserError if `value` is not one of the field's choices or breaks its bound."""
+    if value is None:
+        return
+    if declared.choices and not _is_choice(value, declared.choices):
+        raise UserError(f"unknown {name} {value!r}; use {', '.join(declared.choices)}")
+    if declared.bound == "positive" and not value > 0:  # `not >` also rejects NaN
+        raise UserError(f"{name} must be positive, got {value}")
+    if declared.bound == "non-negative" and not value >= 0:
+        raise UserError(f"{name} must be non-negative, got {value}")
+
+
+def _is_choice(value: Any, choices: tuple[str, ...]) -> bool:
+    if value in choices:
+        return True
+    return any(c.endswith(":N") and isinstance(value, str)
+               and re.fullmatch(re.escape(c[:-1]) + r"\d+", value) for c in choices)
 
 
 def load_config(path: str | Path) -> TrainConfig:
@@ -219,137 +364,148 @@ def dump_config(config: TrainConfig) -> str:
     return yaml.safe_dump(config.to_dict(), sort_keys=False)
 
 
-# -- values -------------------------------------------------------------------------------
-def parse_value(text: str) -> Any:
-    """A flag or `--env-kwargs` value: None/null, a number, a list (`0.5,1.2`), or a string."""
-    if text.strip().lower() in ("none", "null", "~"):
-        return None
-    if "," in text:
-        return [parse_value(part) for part in text.split(",")]
-    for number in (int, float):  # YAML 1.1 reads "3e-4" as a string; Python does not
-        try:
-            return number(text)
-        except ValueError:
-            pass
-    try:
-        value = yaml.safe_load(text)
-    except yaml.YAMLError:
-        return text
-    return value if isinstance(value, int | float | bool | list) else text
-
-
-def parse_env_kwargs(items: list[str]) -> dict[str, Any]:
-    out = {}
-    for item in items:
-        key, sep, value = item.partition(":")
-        if not sep or not key:
-            raise UserError(f"--env-kwargs expects key:value, got {item!r}")
-        out[key] = parse_value(value)
-    return out
-
-
-def _coerce(name: str, hint: Any, value: Any, source: str) -> Any:
-    """Check (and gently convert) one config value against its type hint."""
-    origin, args = typing.get_origin(hint), typing.get_args(hint)
-    if origin in (typing.Union, types.UnionType):
-        if value is None and type(None) in args:
-            return None
-        options = [a for a in args if a is not type(None)]
-        for option in options[:-1]:  # e.g. int | str: the first type that fits
-            try:
-                return _coerce(name, option, value, source)
-            except UserError:
-                pass
-        return _coerce(name, options[-1], value, source)
-    bad = UserError(f"{source}: {name} must be {_describe(hint)}, got {value!r}")
-    if hint in (int, float) and isinstance(value, str):
-        value = parse_value(value)  # YAML 1.1 leaves "3e-4" a string
-    if hint is bool:
-        if not isinstance(value, bool):
-            raise bad
-        return value
-    if hint is int:
-        if isinstance(value, bool) or not isinstance(value, int | float) or value != int(value):
-            raise bad
-        return int(value)
-    if hint is float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise bad
-        return float(value)
-    if hint is str:
-        if not isinstance(value, str):
-            raise bad
-        return value
-    if origin is tuple:
-        items = value if isinstance(value, list | tuple) else [value]
-        item_hint = args[0]
-        if args[-1] is not Ellipsis and len(items) != len(args):
-            raise bad
-        return tuple(_coerce(name, item_hint, v, source) for v in items)
-    if origin is dict:
-        if not isinstance(value, dict):
-            raise bad
-        return dict(value)
-    raise TypeError(f"config field {name} has unsupported type {hint}")
-
-
-def _describe(hint: Any) -> str:
-    origin, args = typing.get_origin(hint), typing.get_args(hint)
-    if origin is tuple:
-        return f"a comma-separated list of {_describe(args[0])}s"
-    return {int: "an integer", float: "a number", str: "a string", bool: "true or false",
-            dict: "a mapping"}.get(hint, str(hint))
-
-
 # -- flags --------------------------------------------------------------------------------
-def add_config_flags(parser: argparse.ArgumentParser) -> None:
-    """One flag per TrainConfig field; unset flags stay out of the namespace (SUPPRESS)."""
-    hints = typing.get_type_hints(TrainConfig)
-    group = parser.add_argument_group("configuration (every field of config.yaml)")
-    defaults = TrainConfig()
-    for f in fields(TrainConfig):
-        if f.name in RECORD_FIELDS:
+def metavar(spec: ConfigField) -> str:
+    """The value a flag takes, as --help and docs/training.md show it."""
+    if spec.option.choices:
+        return "|".join(spec.option.choices)
+    if spec.option.metavar:
+        return spec.option.metavar
+    hint = spec.hint
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+        hint = next(a for a in typing.get_args(hint) if a is not type(None))
+    return {int: "INT", float: "FLOAT", str: "TEXT", bool: ""}.get(hint, "VALUE")
+
+
+def _nullable(spec: ConfigField) -> bool:
+    return type(None) in typing.get_args(spec.hint)
+
+
+def show(value: Any) -> str:
+    """A default as a flag would be written."""
+    if isinstance(value, tuple):
+        return ",".join(str(v) for v in value)
+    if isinstance(value, dict):
+        return " ".join(f"{k}:{v}" for k, v in value.items()) or "(none)"
+    return str(value)
+
+
+def help_line(spec: ConfigField) -> str:
+    """The field's help, its source and its default, as one line (`--help`)."""
+    source = f"{spec.option.source}; " if spec.option.source else ""
+    return f"{spec.option.help} [{source}default: {show(spec.default)}]"
+
+
+def add_config_flags(parser: argparse.ArgumentParser) -> dict[str, Any]:
+    """One flag per config field, in GROUPS' argument groups (returned by name, so the caller
+    can add its own flags to them); unset flags stay out of the namespace (SUPPRESS)."""
+    groups = {name: parser.add_argument_group(name, description)
+              for name, description in GROUPS.items()}
+    for spec in config_fields():
+        if not spec.option.flag:
             continue
-        flag = "--" + f.name.replace("_", "-")
-        default = getattr(defaults, f.name)
-        help_text = f"default: {_show(default)}"
-        if f.name == "env_kwargs":
-            group.add_argument(flag, nargs="*", default=argparse.SUPPRESS, metavar="KEY:VALUE",
-                               help="env options, e.g. velocity_tolerance:None")
-        elif hints[f.name] is bool:
-            group.add_argument(flag, action=argparse.BooleanOptionalAction,
-                               default=argparse.SUPPRESS, help=help_text)
+        group = groups[spec.option.group]
+        text = help_line(spec).replace("%", "%%")  # argparse %-formats help
+        if spec.name == "env_kwargs":
+            group.add_argument(spec.flag, nargs="*", default=argparse.SUPPRESS,
+                               metavar=metavar(spec), help=text)
+        elif spec.hint is bool:
+            group.add_argument(spec.flag, action=argparse.BooleanOptionalAction,
+                               default=argparse.SUPPRESS, help=text)
         else:
-            group.add_argument(flag, dest=f.name, default=argparse.SUPPRESS, metavar="VALUE",
-                               help=help_text)
-    group.add_argument("--lr", default=argparse.SUPPRESS, metavar="VALUE",
-                       help="sets --actor-lr, --critic-lr and --alpha-lr together")
+            group.add_argument(spec.flag, dest=spec.name, default=argparse.SUPPRESS,
+                               metavar=metavar(spec), help=text)
+        if spec.name == "alpha_lr":
+            group.add_argument("--lr", default=argparse.SUPPRESS, metavar="FLOAT",
+                               help=LR_FLAG_HELP)
+    return groups
 
 
 def flag_values(args: argparse.Namespace) -> dict[str, Any]:
     """The config fields given as flags, parsed to values (not yet type-checked)."""
-    names = {f.name for f in fields(TrainConfig)}
-    given = {k: v for k, v in vars(args).items() if k in names}
+    specs = {spec.name: spec for spec in config_fields()}
     out: dict[str, Any] = {}
-    for name, raw in given.items():
+    for name, raw in vars(args).items():
+        spec = specs.get(name)
+        if spec is None:
+            continue
         if name == "env_kwargs":
             out[name] = parse_env_kwargs(raw)
-        elif isinstance(raw, str):
-            out[name] = parse_value(raw)
-        else:
+        elif not isinstance(raw, str) or spec.hint is str:  # text fields: as written
             out[name] = raw
+        elif spec.hint == str | None:
+            out[name] = None if parse_value(raw) is None else raw
+        else:
+            out[name] = parse_value(raw)
     if "lr" in vars(args):
         lr = parse_value(args.lr)
         for name in ("actor_lr", "critic_lr", "alpha_lr"):
             out.setdefault(name, lr)
-    # A flag's value is text: a string field takes it as written.
-    for name in ("env", "formulation", "device", "mode", "policy", "remote", "on_learner_loss"):
-        if name in given:
-            out[name] = given[name]
     return out
 
 
-def _show(value: Any) -> str:
-    if isinstance(value, tuple):
-        return ",".join(str(v) for v in value)
-    return str(value)
+# -- docs/training.md ---------------------------------------------------------------------
+MARKDOWN_BEGIN = ("<!-- config fields: generated by `python -m mintime.config --markdown "
+                  "docs/training.md` from mintime/config.py; do not edit by hand -->")
+MARKDOWN_END = "<!-- end of config fields -->"
+
+
+def markdown() -> str:
+    """Every key of config.yaml, grouped as the flags are: key, flag, value, default, help."""
+
+    def cell(text: str) -> str:
+        return text.replace("|", "\\|")
+
+    lines = [MARKDOWN_BEGIN, ""]
+    for group, description in GROUPS.items():
+        lines += [f"**{group}**: {description}", "",
+                  "| key | flag | value | default | meaning | source |",
+                  "|---|---|---|---|---|---|"]
+        for spec in config_fields():
+            if spec.option.group != group:
+                continue
+            if spec.hint is bool:
+                flag = f"`{spec.flag}` / `--no-{spec.flag[2:]}`"
+            else:
+                flag = f"`{spec.flag}`" if spec.option.flag else "(written by the run)"
+            value = metavar(spec) or "true|false"
+            value += " or None" if _nullable(spec) else ""
+            value += f", {spec.option.bound}" if spec.option.bound else ""
+            lines.append(f"| `{spec.name}` | {flag} | {cell(value)} | "
+                         f"{cell(show(spec.default))} | {cell(spec.option.help)} | "
+                         f"{spec.option.source or ''} |")
+            if spec.name == "alpha_lr":
+                lines.append(f"| | `--lr` | FLOAT | | {LR_FLAG_HELP} | |")
+        lines.append("")
+    lines.append(MARKDOWN_END)
+    return "\n".join(lines)
+
+
+def write_markdown(path: Path) -> bool:
+    """Rewrite the generated block of `path` (between its markers); True if it changed."""
+    text = path.read_text()
+    start, end = text.find(MARKDOWN_BEGIN), text.find(MARKDOWN_END)
+    if start < 0 or end < start:
+        raise UserError(f"{path}: no generated config-field block (its marker lines) found")
+    updated = text[:start] + markdown() + text[end + len(MARKDOWN_END):]
+    if updated != text:
+        path.write_text(updated)
+    return updated != text
+
+
+def _main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m mintime.config",
+                                     description="The config fields as markdown.")
+    parser.add_argument("--markdown", nargs="?", const="-", metavar="FILE", required=True,
+                        help="print the block, or rewrite it in FILE (docs/training.md)")
+    args = parser.parse_args(argv)
+    if args.markdown == "-":
+        print(markdown())
+    else:
+        changed = write_markdown(Path(args.markdown))
+        print(f"{args.markdown}: {'updated' if changed else 'up to date'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(_main())

@@ -41,15 +41,19 @@ def csv_cell(value: Any, digits: int | None = 6) -> str:
     return str(value)
 
 
+def csv_line(cells: Sequence[str]) -> str:
+    """One CSV line (quoted where a cell needs it), ending in a newline."""
+    buffer = io.StringIO()
+    csv.writer(buffer, lineterminator="\n").writerow(cells)
+    return buffer.getvalue()
+
+
 def csv_text(columns: Sequence[str], rows: Iterable[dict[str, Any]],
              digits: int | None = 6) -> str:
     """A header and one line per row (missing keys are empty cells)."""
-    buffer = io.StringIO()
-    writer = csv.writer(buffer, lineterminator="\n")
-    writer.writerow(columns)
-    for row in rows:
-        writer.writerow([csv_cell(row.get(c), digits) for c in columns])
-    return buffer.getvalue()
+    lines = [csv_line(columns)]
+    lines += [csv_line([csv_cell(row.get(c), digits) for c in columns]) for row in rows]
+    return "".join(lines)
 
 
 def write_csv(path: Path, columns: Sequence[str], rows: Iterable[dict[str, Any]],
@@ -69,7 +73,7 @@ def read_yaml(path: str | Path, what: str = "file") -> Any:
     import yaml
 
     path = Path(path)
-    if not path.is_file():
+    if not path.exists():
         raise UserError(f"{what} not found: {path}")
     try:
         return yaml.safe_load(path.read_text())

@@ -16,11 +16,13 @@ runs/NAME/
 Every whole-file write is atomic (a temporary file, fsync, then rename), so a crash at any
 moment leaves either the old file or the new one. The CSV logs are appended row by row; a
 checkpoint records how many bytes of each were written, and resuming cuts them back to that.
+
+Reading a run directory (its config, its step lists) needs no torch: torch is imported where a
+checkpoint or a snapshot is written or read.
 """
 
 from __future__ import annotations
 
-import csv
 import hashlib
 import io
 import json
@@ -31,14 +33,13 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import torch
-
 from mintime.config import TrainConfig, dump_config, load_config
 from mintime.errors import UserError
 from mintime.files import (  # noqa: F401 - re-exported for older imports
     atomic_write_bytes,
     atomic_write_text,
     csv_cell,
+    csv_line,
     read_csv,
     write_csv,
 )
@@ -54,7 +55,7 @@ class CsvLog:
     def __init__(self, path: Path, columns: Sequence[str], truncate_to: int | None = None):
         self.path = path
         self.columns = list(columns)
-        header = (",".join(self.columns) + "\n").encode()
+        header = csv_line(self.columns).encode()
         if truncate_to is None or not path.exists():
             atomic_write_bytes(path, header)
         else:
@@ -64,10 +65,9 @@ class CsvLog:
             with open(path, "r+b") as f:
                 f.truncate(max(truncate_to, len(header)))
         self._file = open(path, "a", newline="")  # noqa: SIM115 - closed by close()
-        self._writer = csv.writer(self._file, lineterminator="\n")
 
     def write(self, row: dict[str, Any]) -> None:
-        self._writer.writerow([csv_cell(row.get(c)) for c in self.columns])
+        self._file.write(csv_line([csv_cell(row.get(c)) for c in self.columns]))
         self._file.flush()
 
     def offset(self) -> int:
@@ -139,6 +139,8 @@ class RunDir:
 
     def save_checkpoint(self, step: int, state: dict[str, Any]) -> Path:
         """Write a checkpoint atomically with its hash, then drop all but the newest two."""
+        import torch
+
         buffer = io.BytesIO()
         torch.save({"format": CHECKPOINT_FORMAT, "step": step, **state}, buffer)
         data = buffer.getvalue()
@@ -170,6 +172,8 @@ class RunDir:
 
     # -- snapshots -------------------------------------------------------------------------
     def save_snapshot(self, step: int, state: dict[str, Any]) -> Path:
+        import torch
+
         buffer = io.BytesIO()
         torch.save({"step": step, **state}, buffer)
         path = self.snapshots / f"step_{step}.pt"
@@ -189,6 +193,8 @@ def _steps_in(folder: Path) -> list[int]:
 
 
 def _read_checkpoint(path: Path) -> dict[str, Any]:
+    import torch
+
     data = path.read_bytes()
     hash_file = path.with_suffix(".sha256")
     if not hash_file.is_file():

@@ -1,0 +1,130 @@
+"""`mintime.cli.main`: what the user can fix ends in one line (exit 2), a diverged run in one
+line (exit 1), and anything else is a bug that shows its traceback."""
+
+from __future__ import annotations
+
+import errno
+import os
+import subprocess
+import sys
+
+import pytest
+
+import mintime.cli
+from mintime.cli import main
+from mintime.errors import TrainingDiverged, UserError
+from mintime.remote.wire import TransportError
+
+
+def stderr_lines(capsys) -> list[str]:
+    return capsys.readouterr().err.strip().splitlines()
+
+
+def failing_envs(monkeypatch, error: BaseException) -> None:
+    """`mintime envs` raises `error` (every command goes through the same `main`)."""
+
+    def handler(args):
+        raise error
+
+    monkeypatch.setattr(mintime.cli, "_envs_command", handler)
+
+
+def test_user_error_is_not_a_value_error():
+    assert not issubclass(UserError, ValueError)
+    with pytest.raises(UserError):
+        raise UserError("bad flag")
+
+
+def test_a_user_error_is_one_line_and_exit_2(tmp_path, capsys):
+    run = tmp_path / "run"
+    assert main(["train", "--steps", "0", "--run-dir", str(run)]) == 2
+    assert stderr_lines(capsys) == ["mintime train: error: steps must be positive, got 0"]
+    assert not run.exists()
+
+
+@pytest.mark.parametrize("error", [ValueError("operands could not be broadcast together"),
+                                   IndexError("index 3 is out of bounds"),
+                                   RuntimeError("mat1 and mat2 shapes cannot be multiplied")])
+def test_a_bug_propagates_instead_of_exit_2(monkeypatch, error):
+    failing_envs(monkeypatch, error)
+    with pytest.raises(type(error), match=str(error)):
+        main(["envs"])
+
+
+def test_a_bug_deep_in_training_propagates(monkeypatch, tmp_path):
+    import mintime.loop
+
+    def broken(config):
+        raise ValueError("shape mismatch deep in SAC")
+
+    monkeypatch.setattr(mintime.loop, "check_task", broken)
+    with pytest.raises(ValueError, match="shape mismatch"):
+        main(["train", "--env", "dot-reacher-easy", "--run-dir", str(tmp_path / "r")])
+
+
+def test_a_bug_shows_its_traceback_and_exit_1():
+    code = ("import sys, mintime.cli as cli\n"
+            "def broken(args):\n"
+            "    return [][0]\n"
+            "cli._envs_command = broken\n"
+            "sys.exit(cli.main(['envs']))\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 1
+    assert "Traceback" in done.stderr and "IndexError" in done.stderr
+
+
+def test_training_diverged_in_any_command_is_one_line_and_exit_1(monkeypatch, capsys):
+    failing_envs(monkeypatch, TrainingDiverged("non-finite critic loss at step 1200\n(detail)"))
+    assert main(["envs"]) == 1
+    assert stderr_lines(capsys) == ["mintime envs: non-finite critic loss at step 1200"]
+
+
+def test_a_transport_error_in_any_command_is_one_line_and_exit_2(monkeypatch, capsys):
+    failing_envs(monkeypatch, TransportError("the learner did not answer"))
+    assert main(["envs"]) == 2
+    assert stderr_lines(capsys) == ["mintime envs: error: the learner did not answer"]
+
+
+@pytest.mark.parametrize("error", [
+    FileNotFoundError(errno.ENOENT, "No such file or directory", "/data/missing.csv"),
+    PermissionError(errno.EACCES, "Permission denied", "/data/locked"),
+    IsADirectoryError(errno.EISDIR, "Is a directory", "/data"),
+])
+def test_an_os_error_on_a_path_is_one_line_and_exit_2(monkeypatch, capsys, error):
+    failing_envs(monkeypatch, error)
+    assert main(["envs"]) == 2
+    assert stderr_lines(capsys) == [f"mintime envs: error: {error.filename}: {error.strerror}"]
+
+
+@pytest.mark.parametrize("error", [PermissionError("operation not permitted"),
+                                   OSError(errno.ENOSPC, "No space left on device")])
+def test_other_os_errors_propagate(monkeypatch, error):
+    failing_envs(monkeypatch, error)
+    with pytest.raises(OSError):
+        main(["envs"])
+
+
+def test_config_on_a_directory_is_one_line_and_exit_2(tmp_path, capsys):
+    assert main(["train", "--config", str(tmp_path), "--run-dir", str(tmp_path / "r")]) == 2
+    lines = stderr_lines(capsys)
+    assert len(lines) == 1 and "cannot read config file" in lines[0] and "directory" in lines[0]
+    assert not (tmp_path / "r").exists()
+
+
+def test_config_not_utf8_is_one_line_and_exit_2(tmp_path, capsys):
+    bad = tmp_path / "bad.yaml"
+    bad.write_bytes(b"steps: 10\nenv: \xff\xfe\x80\n")
+    assert main(["train", "--config", str(bad), "--run-dir", str(tmp_path / "r")]) == 2
+    lines = stderr_lines(capsys)
+    assert len(lines) == 1 and "cannot read config file" in lines[0] and str(bad) in lines[0]
+
+
+def test_main_sets_headless_mujoco_unless_the_caller_chose(monkeypatch, capsys):
+    monkeypatch.delenv("MUJOCO_GL", raising=False)
+    assert main(["envs"]) == 0
+    assert os.environ["MUJOCO_GL"] == "egl"
+    monkeypatch.setenv("MUJOCO_GL", "osmesa")
+    assert main(["envs"]) == 0
+    assert os.environ["MUJOCO_GL"] == "osmesa"
+    capsys.readouterr()
