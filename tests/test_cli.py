@@ -128,3 +128,14 @@ def test_main_sets_headless_mujoco_unless_the_caller_chose(monkeypatch, capsys):
     assert main(["envs"]) == 0
     assert os.environ["MUJOCO_GL"] == "osmesa"
     capsys.readouterr()
+
+
+def test_train_sets_torch_threads_where_the_command_starts(monkeypatch, tmp_path):
+    import mintime.loop
+
+    calls = []
+    monkeypatch.setattr(mintime.cli, "configure_torch", lambda threads: calls.append(threads))
+    monkeypatch.setattr(mintime.loop, "train", lambda config, run_dir, **kw: 0)
+    assert main(["train", "--env", "dot-reacher-easy", "--threads", "3",
+                 "--run-dir", str(tmp_path / "r")]) == 0
+    assert calls == [3]

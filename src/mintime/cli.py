@@ -7,7 +7,9 @@ Every sub-command lives in `_commands()`. How a command ends (`main`, the one pl
 - `TrainingDiverged`: one line naming the step, exit status 1;
 - anything else is a bug: its traceback, exit status 1.
 
-`main` is also where process-wide state is set before a command runs (`MUJOCO_GL`).
+Process-wide state is set here, where a command starts, never by the library behind it:
+`MUJOCO_GL` (headless rendering) in `main` before any command imports dm_control, and torch's
+threads and subnormal flushing (`--threads`) in `train` before the run is built.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from pathlib import Path
 
 import mintime
 from mintime.errors import TrainingDiverged, UserError
-from mintime.runtime import one_line
+from mintime.runtime import configure_torch, one_line
 
 #: OS errors on a path the user gave (`--config DIR`, `--out` on a missing disk): the user's
 #: to fix. Others (a full disk, a broken pipe, a socket) are not caught: they show a traceback.
@@ -91,8 +93,10 @@ def _train_command(args: argparse.Namespace) -> int:
         # The new budget is checked as any config value is.
         steps = (TrainConfig.from_dict({"steps": flags["steps"]}, "--steps").steps
                  if "steps" in flags else None)
-        if RunDir.open(args.resume).config().mode in ("remote-local", "remote"):
+        saved = RunDir.open(args.resume).config()
+        if saved.mode in ("remote-local", "remote"):
             _check_token(token)
+        configure_torch(saved.threads)
         status = resume(args.resume, steps=steps, quiet=args.quiet, token=token)
         run_dir = Path(args.resume)
     else:
@@ -102,6 +106,7 @@ def _train_command(args: argparse.Namespace) -> int:
             _check_token(token)
         check_task(config)  # before the run directory is created
         run_dir = Path(args.run_dir or _default_run_dir(config))
+        configure_torch(config.threads)
         status = train(config, run_dir, quiet=args.quiet, token=token)
     if status == 0 and (run_dir / "summary.json").is_file():
         _print_summary(run_dir)
