@@ -11,6 +11,9 @@ docs/training.md (`python -m mintime.config --markdown docs/training.md` rewrite
 `config.yaml` is one flat mapping of every field (the SAC keys first) and round-trips:
 `mintime train --config runs/NAME/config.yaml --run-dir other` repeats a run. Precedence:
 defaults < `--config` file < flags. Reading it needs neither torch nor an env.
+
+One concept, one module: the declaration of the config and everything generated from it (the
+file, the flags, the checks, the docs), a little over 500 lines.
 """
 
 from __future__ import annotations
