@@ -1,4 +1,5 @@
-"""The UR5 and Franka drivers over their simulated SDKs (mintime.robots.sim_devices).
+"""The UR5 and Franka drivers over their simulated SDKs (mintime.robots.ur5_sim,
+mintime.robots.franka_sim).
 
 No SDK is installed: `robot="sim"` hands the drivers ur_rtde / panda_py stand-ins with the
 SDKs' method names, so what runs here is the drivers' real code (speedJ / set_control, state
@@ -18,8 +19,9 @@ from mintime.errors import UserError
 from mintime.formulations import GuidingReward, MinimumTime
 from mintime.robots import franka, ur5
 from mintime.robots.device import RobotSafetyStop
+from mintime.robots.franka_sim import PANDA_START, SimulatedPanda, panda_fk
 from mintime.robots.safety import WorkspaceBox
-from mintime.robots.sim_devices import PANDA_START, SimulatedPanda, SimulatedUR5, panda_fk
+from mintime.robots.ur5_sim import SimulatedUR5
 
 
 def ur5_device(**kwargs) -> tuple[ur5.UR5Device, SimulatedUR5]:

@@ -1,4 +1,4 @@
-"""The Vector driver over its simulated SDK (mintime.robots.sim_devices.SimulatedVector).
+"""The Vector driver over its simulated SDK (mintime.robots.vector_sim.SimulatedVector).
 
 No SDK is installed: `robot="sim"` hands `VectorDevice` and `VectorCamera` an `anki_vector`
 stand-in (Robot with motors / behavior / status / camera, util), so the driver's real code
@@ -19,7 +19,7 @@ from mintime.errors import UserError
 from mintime.formulations import GuidingReward, MinimumTime
 from mintime.robots import vector
 from mintime.robots.device import RobotSafetyStop
-from mintime.robots.sim_devices import VECTOR_TRACK, SimulatedVector
+from mintime.robots.vector_sim import VECTOR_TRACK, SimulatedVector
 
 
 def vector_device() -> tuple[vector.VectorDevice, SimulatedVector]:

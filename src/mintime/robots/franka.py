@@ -42,7 +42,7 @@ franka_env.py`` and ``reacher.yaml``):
   (default: only the simulated robot).
 
 ``robot="sim"`` (the default) gives the driver `SimulatedPanda`'s panda_py stand-in
-(`mintime.robots.sim_devices`); any other value is the robot's hostname / IP (panda_py imported
+(`mintime.robots.franka_sim`); any other value is the robot's hostname / IP (panda_py imported
 then: ``pip install mintime[franka]``).
 
 Tested (tests/test_robot_arms.py, on the simulated SDK in simulated time; no SDK installed, no
@@ -64,8 +64,8 @@ import numpy as np
 from mintime.envs.image_goals import FRANKA_VISUAL_REACHER_FRACTION
 from mintime.errors import UserError
 from mintime.robots.device import RobotState, check_velocity
+from mintime.robots.franka_sim import BeanBag, SimulatedPanda
 from mintime.robots.safety import WorkspaceBox
-from mintime.robots.sim_devices import BeanBag, SimulatedPanda
 from mintime.robots.task import RobotTask, TaskOptions
 from mintime.robots.ur5 import arm_task, braking_limits, worst_on_path
 from mintime.values import number

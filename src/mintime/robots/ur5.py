@@ -35,7 +35,7 @@ setup "Visual-UR5-min-time"):
   `auto_unlock` (default: only the simulated robot); a real robot wants a person to look first.
 
 ``robot="sim"`` (the default) gives the driver `SimulatedUR5`'s ur_rtde fakes
-(`mintime.robots.sim_devices`): the same `UR5Device` code runs, speedJ calls included. Any other
+(`mintime.robots.ur5_sim`): the same `UR5Device` code runs, speedJ calls included. Any other
 value is the robot's IP address; ur_rtde is imported then (``pip install mintime[ur5]``).
 With a real robot the target is drawn by `ScreenTarget` (a full-screen matplotlib window on the
 monitor, as ReLoD's MonitorTarget) and the camera is an OpenCV source (``camera=0``, a
@@ -63,8 +63,8 @@ from mintime.errors import UserError
 from mintime.robots.camera import make_camera
 from mintime.robots.device import RobotState, check_velocity
 from mintime.robots.safety import WATCHDOG_CYCLES, SafeDevice, SafetyLimits, WorkspaceBox
-from mintime.robots.sim_devices import SimulatedUR5
 from mintime.robots.task import MaskGoalTest, RobotTask, TaskOptions
+from mintime.robots.ur5_sim import SimulatedUR5
 from mintime.values import number
 
 #: Table 2: the min-time time limit, 150 steps (6 s at 25 Hz).

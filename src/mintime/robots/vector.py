@@ -29,7 +29,7 @@ The task (`make(**options) -> RobotTask`):
   wheels and raises `RobotSafetyStop`).
 
 ``robot="sim"`` (the default) gives the driver `SimulatedVector`'s anki_vector stand-in
-(`mintime.robots.sim_devices`): the same `VectorDevice` and `VectorCamera` code runs. Any other
+(`mintime.robots.vector_sim`): the same `VectorDevice` and `VectorCamera` code runs. Any other
 value is the robot's serial number ("" for the SDK's default robot); anki_vector is imported
 then (``pip install mintime[vector]``).
 
@@ -58,8 +58,8 @@ from mintime.errors import UserError
 from mintime.robots.camera import CameraTimeout, Frame, make_camera
 from mintime.robots.device import RobotState, check_velocity
 from mintime.robots.safety import WATCHDOG_CYCLES, SafeDevice, SafetyLimits
-from mintime.robots.sim_devices import VECTOR_TRACK, SimulatedVector
 from mintime.robots.task import MaskGoalTest, RobotTask, TaskOptions
+from mintime.robots.vector_sim import VECTOR_TRACK, SimulatedVector
 from mintime.values import number
 
 #: Table 2: 300 steps (30 s at 10 Hz).

@@ -1,0 +1,362 @@
+"""The simulated Anki Vector behind wirepod-vector-sdk's interface (`anki_vector.Robot`: its
+motors, behavior, status and camera; `anki_vector.util`), with the names and semantics the
+driver `mintime.robots.vector` uses: its set_wheel_motors calls, its state reads, its cliff and
+pick-up handling, its disconnect.
+
+`SimulatedVector`: a differential drive (track 48 mm) in a walled 0.4 m square arena with the
+charger symbol (a 10 cm blue square on a white border, our choice) on one wall; the camera (90
+degrees wide, 3 cm above the floor) looks straight ahead. The arena's size and the symbol's
+were chosen so that a random policy hits the goal about as often as Table 2 says the real one
+did (docs/robots/vector.md). ``drive_straight`` and ``turn_in_place`` block for their duration.
+
+Every velocity command advances the simulated clock by one command cycle (`cycle` seconds, the
+task's ``dt / action_repeat``), and blocking motions advance it by their duration: runs are
+deterministic and faster than real time. Nothing here imports an SDK; with ``robot="sim"`` the
+driver runs its real code path against this model.
+
+Test hooks: ``SimulatedVector.inject(cliff=..., picked_up=..., on_charger=...)``; the world
+records the SDK calls it got in `calls` (name, args). Tested through the driver
+(tests/test_vector.py).
+"""
+
+from __future__ import annotations
+
+import math
+import types
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from mintime.robots.sim_scene import CallRecorder, PinholeCamera, paint
+
+#: Vector's wheel track (distance between the treads), metres (our measurement of the robot).
+VECTOR_TRACK = 0.048
+#: The camera's height above the floor and its horizontal field of view (our pinhole model of
+#: Vector's wide-angle camera; the SDK's images are 640 x 360).
+VECTOR_CAMERA_HEIGHT = 0.03
+VECTOR_HFOV = math.radians(90.0)
+
+
+@dataclass
+class ChargerScene:
+    """The arena: a square of half-side `half` metres with walls, the charger symbol (a blue
+    square of side `side` m with a white border, our choice of pattern) on the wall x = +half,
+    centred at y = 0, its centre `height` m above the floor. Vector starts facing it from
+    `start` metres away."""
+
+    half: float = 0.2
+    side: float = 0.1
+    height: float = 0.07
+    start: float = 0.2
+
+
+#: The Vector scene's colours: floor, wall, skirting, the symbol's white border, the symbol.
+VECTOR_PALETTE = np.array([(92, 84, 76), (182, 180, 172), (120, 118, 112), (236, 236, 236),
+                           (28, 64, 222)], dtype=np.uint8)
+
+
+class SimulatedVector(CallRecorder):
+    """A Vector in the charger arena: the world behind the `anki_vector.Robot` fake.
+
+    State: position (x, y) m, heading (rad, 0 = facing the charger wall), wheel speeds (mm/s).
+    `cycle`: simulated seconds per `set_wheel_motors` call. Flags set by `inject`.
+    """
+
+    def __init__(self, cycle: float = 0.1, image_size: tuple[int, int] = (90, 160),
+                 scene: ChargerScene | None = None) -> None:
+        super().__init__()
+        self.cycle = float(cycle)
+        self.scene = scene if scene is not None else ChargerScene()
+        self.x = self.scene.half - self.scene.start
+        self.y = 0.0
+        self.heading = 0.0
+        self.left = 0.0
+        self.right = 0.0
+        self.time = 0.0
+        self.connected = False
+        self.feed = False
+        self.head_angle = 0.0
+        self.flags = {"cliff": False, "picked_up": False, "on_charger": False}
+        self.camera = PinholeCamera(image_size, VECTOR_HFOV)
+        self.image_id = 0
+        self._image_cache: tuple[Any, np.ndarray] | None = None
+
+    def inject(self, **flags: bool) -> None:
+        """Set status flags (cliff, picked_up, on_charger); a cliff or a pick-up stops the
+        wheels, as Vector's own reflexes do."""
+        for name, value in flags.items():
+            if name not in self.flags:
+                raise KeyError(name)
+            self.flags[name] = bool(value)
+        if self.flags["cliff"] or self.flags["picked_up"]:
+            self.left = self.right = 0.0
+
+    def drive(self, left_mmps: float, right_mmps: float, duration: float) -> None:
+        """Integrate the differential drive (exact arcs) for `duration`; walls stop it."""
+        vl, vr = left_mmps / 1000.0, right_mmps / 1000.0
+        v, w = (vl + vr) / 2.0, (vr - vl) / VECTOR_TRACK
+        if abs(w) < 1e-9:
+            x = self.x + v * duration * math.cos(self.heading)
+            y = self.y + v * duration * math.sin(self.heading)
+        else:
+            radius = v / w
+            heading = self.heading + w * duration
+            x = self.x + radius * (math.sin(heading) - math.sin(self.heading))
+            y = self.y - radius * (math.cos(heading) - math.cos(self.heading))
+        self.heading = (self.heading + w * duration + math.pi) % (2 * math.pi) - math.pi
+        room = self.scene.half - 0.05  # Vector's body keeps its centre 5 cm off a wall
+        self.x = float(np.clip(x, -room, room))
+        self.y = float(np.clip(y, -room, room))
+        self.time += duration
+
+    def render(self) -> np.ndarray:
+        """Vector's camera image: floor, walls, the blue charger symbol."""
+        key = (self.x, self.y, self.heading)
+        if self._image_cache is not None and self._image_cache[0] == key:
+            return self._image_cache[1]
+        c, s = math.cos(self.heading), math.sin(self.heading)
+        # Camera axes: forward (c, s, 0), right (s, -c, 0), down (0, 0, -1).
+        rotation = np.array([[s, 0.0, c], [-c, 0.0, s], [0.0, -1.0, 0.0]])
+        rays = self.camera.world_rays(rotation)
+        half = self.scene.half
+        dx, dy, dz = rays[:, 0], rays[:, 1], rays[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tx = np.where(dx > 0, (half - self.x) / dx, (-half - self.x) / dx)
+            ty = np.where(dy > 0, (half - self.y) / dy, (-half - self.y) / dy)
+            tf = np.where(dz < 0, -VECTOR_CAMERA_HEIGHT / dz, np.inf)
+        tx = np.where(np.isfinite(tx) & (tx > 0), tx, np.inf)
+        ty = np.where(np.isfinite(ty) & (ty > 0), ty, np.inf)
+        t_wall = np.minimum(tx, ty)
+        wall = t_wall < tf
+        z = t_wall * dz  # the wall point's height above the camera
+        above = self.scene.height - VECTOR_CAMERA_HEIGHT
+        on_x = wall & (tx <= ty) & (dx > 0)
+        y_hit = self.y + tx * dy
+        r = self.scene.side / 2
+        labels = np.where(wall, np.where(z < 0.012 - VECTOR_CAMERA_HEIGHT, 2, 1), 0)
+        border = on_x & (np.abs(y_hit) <= r * 1.3) & (np.abs(z - above) <= r * 1.3)
+        symbol = on_x & (np.abs(y_hit) <= r) & (np.abs(z - above) <= r)
+        labels = np.where(border, 3, labels)
+        labels = np.where(symbol, 4, labels)
+        out = paint(labels, VECTOR_PALETTE, self.camera.size)
+        self._image_cache = (key, out)
+        return out
+
+    def sdk(self) -> types.SimpleNamespace:
+        """A stand-in for the `anki_vector` module: Robot and util."""
+        world = self
+        return types.SimpleNamespace(
+            Robot=lambda serial=None, *a, **k: SimulatedVectorRobot(world, serial),
+            util=vector_util,
+            exceptions=types.SimpleNamespace(VectorException=RuntimeError),
+        )
+
+
+@dataclass(frozen=True)
+class Distance:
+    distance_mm: float
+
+
+@dataclass(frozen=True)
+class Speed:
+    speed_mmps: float
+
+
+@dataclass(frozen=True)
+class Angle:
+    radians: float
+
+    @property
+    def degrees(self) -> float:
+        return math.degrees(self.radians)
+
+
+#: The parts of `anki_vector.util` the driver uses.
+vector_util = types.SimpleNamespace(
+    distance_mm=lambda mm: Distance(float(mm)),
+    speed_mmps=lambda mmps: Speed(float(mmps)),
+    degrees=lambda deg: Angle(math.radians(float(deg))),
+    radians=lambda rad: Angle(float(rad)),
+)
+
+
+class _Motors:
+    def __init__(self, world: SimulatedVector) -> None:
+        self.world = world
+
+    def set_wheel_motors(self, left_wheel_speed: float, right_wheel_speed: float,
+                         left_wheel_accel: float = 0.0, right_wheel_accel: float = 0.0) -> None:
+        """Drive the treads at these speeds (mm/s) until told otherwise; the simulated clock
+        advances one command cycle."""
+        w = self.world
+        w.record("set_wheel_motors", float(left_wheel_speed), float(right_wheel_speed))
+        if not w.connected:
+            raise RuntimeError("Vector: not connected")
+        if w.flags["cliff"] or w.flags["picked_up"]:
+            w.left = w.right = 0.0
+            w.time += w.cycle
+            return
+        w.left, w.right = float(left_wheel_speed), float(right_wheel_speed)
+        w.drive(w.left, w.right, w.cycle)
+
+    def stop_all_motors(self) -> None:
+        w = self.world
+        w.record("stop_all_motors")
+        w.left = w.right = 0.0
+
+
+class _Behavior:
+    def __init__(self, world: SimulatedVector) -> None:
+        self.world = world
+
+    def drive_straight(self, distance: Distance, speed: Speed, should_play_anim: bool = True,
+                       num_retries: int = 0) -> None:
+        w = self.world
+        w.record("drive_straight", distance.distance_mm, speed.speed_mmps)
+        mmps = math.copysign(abs(speed.speed_mmps), distance.distance_mm)
+        duration = abs(distance.distance_mm) / max(abs(speed.speed_mmps), 1e-9)
+        w.drive(mmps, mmps, duration)
+        w.left = w.right = 0.0
+
+    def turn_in_place(self, angle: Angle, speed: Angle = Angle(0.0), accel: Angle = Angle(0.0),
+                      angle_tolerance: Angle = Angle(0.0), is_absolute: bool = False,
+                      num_retries: int = 0) -> None:
+        w = self.world
+        w.record("turn_in_place", angle.radians, is_absolute)
+        target = angle.radians if is_absolute else w.heading + angle.radians
+        turn = (target - w.heading + math.pi) % (2 * math.pi) - math.pi
+        rate = speed.radians if speed.radians > 0 else math.radians(100.0)
+        w.heading = (target + math.pi) % (2 * math.pi) - math.pi
+        w.time += abs(turn) / rate
+        w.left = w.right = 0.0
+
+    def set_head_angle(self, angle: Angle, **_: Any) -> None:
+        self.world.record("set_head_angle", angle.radians)
+        self.world.head_angle = angle.radians
+
+    def set_lift_height(self, height: float, **_: Any) -> None:
+        self.world.record("set_lift_height", height)
+
+    def drive_off_charger(self) -> None:
+        w = self.world
+        w.record("drive_off_charger")
+        w.flags["on_charger"] = False
+
+
+class _Status:
+    def __init__(self, world: SimulatedVector) -> None:
+        self.world = world
+
+    @property
+    def is_cliff_detected(self) -> bool:
+        return self.world.flags["cliff"]
+
+    @property
+    def is_picked_up(self) -> bool:
+        return self.world.flags["picked_up"]
+
+    @property
+    def is_on_charger(self) -> bool:
+        return self.world.flags["on_charger"]
+
+    @property
+    def are_wheels_moving(self) -> bool:
+        return self.world.left != 0.0 or self.world.right != 0.0
+
+
+@dataclass
+class SimulatedCameraImage:
+    """`anki_vector.camera.CameraImage`: `raw_image` a PIL image, `image_id`."""
+
+    raw_image: Any
+    image_id: int
+
+
+class _Camera:
+    def __init__(self, world: SimulatedVector) -> None:
+        self.world = world
+
+    def init_camera_feed(self) -> None:
+        self.world.record("init_camera_feed")
+        self.world.feed = True
+
+    def close_camera_feed(self) -> None:
+        self.world.record("close_camera_feed")
+        self.world.feed = False
+
+    @property
+    def image_streaming_enabled(self) -> bool:
+        return self.world.feed
+
+    @property
+    def latest_image(self) -> SimulatedCameraImage:
+        from PIL import Image
+
+        w = self.world
+        if not w.feed:
+            raise RuntimeError("VectorCameraFeedException: the camera feed is not running")
+        w.image_id += 1
+        return SimulatedCameraImage(Image.fromarray(w.render()), w.image_id)
+
+
+@dataclass(frozen=True)
+class _Position:
+    x: float
+    y: float
+    z: float = 0.0
+
+
+@dataclass(frozen=True)
+class _Rotation:
+    angle_z: Angle
+
+
+@dataclass(frozen=True)
+class _Pose:
+    position: _Position
+    rotation: _Rotation
+
+
+class SimulatedVectorRobot:
+    """`anki_vector.Robot` over a `SimulatedVector` (millimetres, as the SDK's poses)."""
+
+    def __init__(self, world: SimulatedVector, serial: str | None) -> None:
+        self.world = world
+        self.serial = serial
+        self.motors = _Motors(world)
+        self.behavior = _Behavior(world)
+        self.status = _Status(world)
+        self.camera = _Camera(world)
+
+    def connect(self, timeout: int = 10) -> None:
+        self.world.record("connect", self.serial)
+        self.world.connected = True
+
+    def disconnect(self) -> None:
+        w = self.world
+        w.record("disconnect")
+        w.connected = False
+        w.feed = False
+        w.left = w.right = 0.0
+
+    @property
+    def pose(self) -> _Pose:
+        w = self.world
+        return _Pose(_Position(w.x * 1000.0, w.y * 1000.0), _Rotation(Angle(w.heading)))
+
+    @property
+    def pose_angle_rad(self) -> float:
+        return self.world.heading
+
+    @property
+    def left_wheel_speed_mmps(self) -> float:
+        return self.world.left
+
+    @property
+    def right_wheel_speed_mmps(self) -> float:
+        return self.world.right
+
+    @property
+    def head_angle_rad(self) -> float:
+        return self.world.head_angle
