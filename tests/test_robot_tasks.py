@@ -9,6 +9,8 @@ ending a run (exit 4, checkpoint kept) and the run resumed on a robot that is wh
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 import threading
 import time
 import warnings
@@ -68,6 +70,49 @@ def test_envs_lists_the_robot_tasks_with_their_defaults(capsys):
     for env_id, limit in PAPER_TIME_LIMITS.items():
         assert env_id in out
         assert f"time_limit={limit}" in out
+
+
+_IMPORT_CHECK = """
+import sys
+import mintime
+
+def robots():
+    return sorted(m for m in sys.modules if m == "mintime.robots"
+                  or m.startswith("mintime.robots."))
+
+assert robots() == [], robots()
+heavy = [m for m in ("cv2", "serial", "mujoco", "torch") if m in sys.modules]
+assert heavy == [], heavy
+env = mintime.make("vector-charger-detector", seed=0, realtime=False)
+env.reset()
+loaded = robots()
+assert "mintime.robots.vector" in loaded, loaded
+assert not {"mintime.robots.ur5", "mintime.robots.franka", "mintime.robots.create2"} & set(loaded)
+env.close()
+print("ok")
+"""
+
+
+def test_import_mintime_imports_no_robot_and_make_loads_only_its_own():
+    """The registry lists the robot tasks without importing them; making one imports its
+    module (and what it needs), not the other robots'."""
+    done = subprocess.run([sys.executable, "-c", _IMPORT_CHECK], capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 0 and done.stdout.strip() == "ok", done.stderr
+
+
+@pytest.mark.parametrize("env_id", ROBOT_ENV_IDS)
+def test_the_catalogue_holds_each_robot_modules_own_options(env_id):
+    import importlib
+
+    spec = mintime.ENVS[env_id]
+    robot = importlib.import_module(f"mintime.robots.{_ROBOT_MODULES[env_id]}")
+    assert dict(spec.options) == {k: v for k, v in robot.OPTIONS.items() if k != "seed"}
+    assert spec.formulation_options["min-time"] == {"time_limit": robot.TIME_LIMIT}
+
+
+_ROBOT_MODULES = {"ur5-visual-reacher": "ur5", "franka-visual-reacher": "franka",
+                  "create-reacher": "create2", "vector-charger-detector": "vector"}
 
 
 def test_train_and_hits_run_on_a_robot_task(tmp_path, capsys):

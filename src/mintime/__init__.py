@@ -6,11 +6,11 @@
 See `mintime.envs` for the tasks and `mintime.formulations` for Table 1 of the paper.
 """
 
-from mintime.envs.registry import ENVS, _register_with_gymnasium, make
+from mintime.envs.registry import ENVS, make, register_with_gymnasium
 from mintime.formulations import ContactReward, GuidingReward, MinimumTime
 
 __version__ = "0.1.0"
 
-_register_with_gymnasium()
+register_with_gymnasium()
 
 __all__ = ["ENVS", "ContactReward", "GuidingReward", "MinimumTime", "__version__", "make"]

@@ -2,19 +2,26 @@
 
 `make(env_id, formulation="min-time", seed=None, **options)` builds a GoalEnv and wraps it in a
 formulation. Options go to whichever of the two takes them; an option neither takes, an
-unknown env id or formulation, or a bad value raise one `ValueError`.
+unknown env id or formulation, or a bad value raise one `UserError`.
+
+Building the catalogue imports no env and no robot: each spec's factory imports its module when
+the env is made, and a robot task's options (which its module `mintime.robots.NAME` defines) are
+read from that module the first time they are asked for (`mintime envs`, a config naming it).
 """
 
 from __future__ import annotations
 
 import difflib
-from collections.abc import Callable
+import functools
+import importlib
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
 import gymnasium as gym
 
 from mintime.envs.base import GoalEnv
+from mintime.errors import UserError
 from mintime.formulations import FORMULATIONS, Formulation
 
 
@@ -27,12 +34,12 @@ class EnvSpec:
     description: str
     factory: Callable[..., GoalEnv]
     #: The env's options and their defaults.
-    options: dict[str, Any] = field(default_factory=dict)
+    options: Mapping[str, Any] = field(default_factory=dict)
     #: Per formulation, defaults that differ from `options`.
-    formulation_defaults: dict[str, dict[str, Any]] = field(default_factory=dict)
+    formulation_defaults: Mapping[str, dict[str, Any]] = field(default_factory=dict)
     #: Per formulation, the formulation's option defaults for this task (e.g. the paper's
     #: time limit of a robot task); the formulation's own defaults otherwise.
-    formulation_options: dict[str, dict[str, Any]] = field(default_factory=dict)
+    formulation_options: Mapping[str, dict[str, Any]] = field(default_factory=dict)
 
     def defaults_for(self, formulation: str) -> dict[str, Any]:
         return {**self.options, **self.formulation_defaults.get(formulation, {})}
@@ -76,27 +83,59 @@ def _sim_visual_reacher(**kwargs: Any) -> GoalEnv:
 
 def _robot(module: str) -> Callable[..., GoalEnv]:
     def build(**kwargs: Any) -> GoalEnv:
-        import importlib
-
         return importlib.import_module(f"mintime.robots.{module}").make(**kwargs)
 
     return build
 
 
-def _robot_spec(env_id: str, gym_id: str, module: str, description: str) -> EnvSpec:
-    """A robot task of Sec. 6 (`mintime.robots.MODULE`): its options, the paper's time limit
-    for min-time and, where the paper has one (UR5, Franka), its guiding version's settings."""
-    import importlib
-
+@functools.cache
+def _robot_metadata(module: str) -> dict[str, dict[str, Any]]:
+    """What `mintime.robots.MODULE` says of its task: its options (`OPTIONS`, less the seed),
+    the paper's time limit for min-time (`TIME_LIMIT`) and, where the paper has one (UR5,
+    Franka), its guiding version's settings (`GUIDING_OPTIONS`)."""
     robot = importlib.import_module(f"mintime.robots.{module}")
-    options = {k: v for k, v in robot.OPTIONS.items() if k != "seed"}
     guiding = dict(getattr(robot, "GUIDING_OPTIONS", {}))
     episode_length = guiding.pop("episode_length", robot.TIME_LIMIT)
-    per_formulation = {"min-time": {"time_limit": robot.TIME_LIMIT},
-                       "guiding": {"episode_length": episode_length},
-                       "contact": {"episode_length": episode_length}}
-    return EnvSpec(env_id, gym_id, description, _robot(module), options,
-                   {"guiding": guiding, "contact": guiding} if guiding else {}, per_formulation)
+    return {
+        "options": {k: v for k, v in robot.OPTIONS.items() if k != "seed"},
+        "formulation_defaults": {"guiding": guiding, "contact": guiding} if guiding else {},
+        "formulation_options": {"min-time": {"time_limit": robot.TIME_LIMIT},
+                                "guiding": {"episode_length": episode_length},
+                                "contact": {"episode_length": episode_length}},
+    }
+
+
+class _RobotMetadata(Mapping[str, Any]):
+    """One part of a robot task's metadata (see `_robot_metadata`), read from its module on
+    first use: the catalogue lists the robots without importing their drivers."""
+
+    def __init__(self, module: str, part: str) -> None:
+        self._module = module
+        self._part = part
+
+    def _data(self) -> dict[str, Any]:
+        return _robot_metadata(self._module)[self._part]
+
+    def __getitem__(self, key: str) -> Any:
+        return self._data()[key]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._data())
+
+    def __len__(self) -> int:
+        return len(self._data())
+
+    def __repr__(self) -> str:
+        return repr(self._data())
+
+
+def _robot_spec(env_id: str, gym_id: str, module: str, description: str) -> EnvSpec:
+    """A robot task of Sec. 6, made by `mintime.robots.MODULE.make`; its options and
+    per-formulation defaults are that module's, read when first asked for."""
+    return EnvSpec(env_id, gym_id, description, _robot(module),
+                   _RobotMetadata(module, "options"),
+                   _RobotMetadata(module, "formulation_defaults"),
+                   _RobotMetadata(module, "formulation_options"))
 
 
 def _dot_reacher(**kwargs: Any) -> GoalEnv:
@@ -197,11 +236,11 @@ def formulation_defaults(env_id: str, formulation: str) -> dict[str, Any]:
 
 
 def get_spec(env_id: str) -> EnvSpec:
-    """The spec of `env_id`, or a ValueError listing the valid ids."""
+    """The spec of `env_id`, or a UserError listing the valid ids."""
     if env_id not in ENVS:
         close = difflib.get_close_matches(str(env_id), ENVS, n=1)
         hint = f" (did you mean {close[0]!r}?)" if close else ""
-        raise ValueError(
+        raise UserError(
             f"unknown env {env_id!r}{hint}; valid envs: {', '.join(ENVS)}"
         )
     return ENVS[env_id]
@@ -209,7 +248,7 @@ def get_spec(env_id: str) -> EnvSpec:
 
 def get_formulation(name: str) -> type[Formulation]:
     if name not in FORMULATIONS:
-        raise ValueError(
+        raise UserError(
             f"unknown formulation {name!r}; valid formulations: {', '.join(FORMULATIONS)}"
         )
     return FORMULATIONS[name]
@@ -232,7 +271,7 @@ def make(
 def split_options(env_id: str, formulation: str, options: dict[str, Any]
                   ) -> tuple[dict[str, Any], dict[str, Any]]:
     """`options` split into the env's and the formulation's, each with its defaults filled
-    in; a ValueError naming the accepted options for one that is neither."""
+    in; a UserError naming the accepted options for one that is neither."""
     spec = get_spec(env_id)
     env_options = spec.defaults_for(formulation)
     formulation_options = {**get_formulation(formulation).options,
@@ -244,7 +283,7 @@ def split_options(env_id: str, formulation: str, options: dict[str, Any]
             env_options[key] = value
         else:
             accepted = sorted({*env_options, *formulation_options})
-            raise ValueError(
+            raise UserError(
                 f"{env_id} with formulation {formulation!r} takes no option {key!r}; "
                 f"accepted: {', '.join(accepted)}"
             )
@@ -253,16 +292,16 @@ def split_options(env_id: str, formulation: str, options: dict[str, Any]
 
 def make_goal_env(env_id: str, seed: int | None = None, **env_options: Any) -> GoalEnv:
     """The bare GoalEnv (no formulation): what `mintime env-server` serves. Options not given
-    take the env's defaults; one it does not take is a ValueError."""
+    take the env's defaults; one it does not take is a UserError."""
     spec = get_spec(env_id)
     unknown = sorted(set(env_options) - set(spec.options))
     if unknown:
-        raise ValueError(f"{env_id} takes no option {unknown[0]!r}; accepted: "
+        raise UserError(f"{env_id} takes no option {unknown[0]!r}; accepted: "
                          f"{', '.join(spec.options)}")
     return spec.factory(seed=seed, **{**spec.options, **env_options})
 
 
-def _register_with_gymnasium() -> None:
+def register_with_gymnasium() -> None:
     """`gymnasium.make("mintime/ReacherHard-v0", formulation="min-time")` and so on."""
     for spec in ENVS.values():
         if spec.gym_id not in gym.registry:

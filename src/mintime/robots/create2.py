@@ -67,6 +67,7 @@ from mintime.robots.create2_sim import ROOM_SIDE
 from mintime.robots.device import RobotSafetyStop, RobotState
 from mintime.robots.safety import WATCHDOG_CYCLES, SafeDevice, SafetyLimits
 from mintime.robots.task import MaskGoalTest, RobotTask, TaskOptions
+from mintime.runtime import one_line
 from mintime.values import number
 
 logger = logging.getLogger("mintime.robots")
@@ -191,7 +192,7 @@ class Create2:
                                          write_timeout=1.0)
         except (serial.SerialException, OSError, ValueError) as error:
             raise UserError(f"cannot open the Create 2's serial port {self.port}: "
-                            f"{_one_line(error)}") from None
+                            f"{one_line(error)}") from None
         self._running = True
         self._reader = threading.Thread(target=self._read_loop, name="Create2 reader",
                                         daemon=True)
@@ -219,7 +220,7 @@ class Create2:
                 if self._running:
                     self._error = error
                     logger.error("Create 2 on %s: reading failed: %s", self.port,
-                                 _one_line(error))
+                                 one_line(error))
                 break
             if data:
                 for frame in self.parser.feed(data, time.monotonic()):
@@ -326,7 +327,7 @@ class Create2:
         try:
             self._drive(0, 0)
         except Exception as error:
-            logger.error("Create 2 on %s: stop failed: %s", self.port, _one_line(error))
+            logger.error("Create 2 on %s: stop failed: %s", self.port, one_line(error))
 
     def unsafe(self, state: RobotState) -> str | None:
         f = state.flags
@@ -339,7 +340,7 @@ class Create2:
             mode = oi.OIMode(f.get("oi_mode", 0)).name.lower()
             return f"the Create 2 left {self.mode} mode (OI mode {mode})"
         if self._error is not None:
-            return f"the serial port failed: {_one_line(self._error)}"
+            return f"the serial port failed: {one_line(self._error)}"
         if not self.sync and time.monotonic() - state.time > STREAM_SILENCE:
             return f"no sensor frame for {time.monotonic() - state.time:.1f} s"
         return None
@@ -383,7 +384,7 @@ class Create2:
                     self._write(oi.stop())
                     self._serial.flush()
                 except Exception as error:
-                    logger.error("Create 2 on %s: closing: %s", self.port, _one_line(error))
+                    logger.error("Create 2 on %s: closing: %s", self.port, one_line(error))
             self._closed = True
             self._shutdown()
         finally:
@@ -527,10 +528,6 @@ def _fraction(name: str, value: Any) -> float:
         raise UserError(f"{name} must be a share of the battery's capacity in (0, 1), "
                         f"got {value!r}")
     return v
-
-
-def _one_line(error: BaseException) -> str:
-    return " ".join(str(error).split()) or type(error).__name__
 
 
 def make(**options: Any) -> RobotTask:

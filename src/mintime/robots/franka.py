@@ -68,6 +68,7 @@ from mintime.robots.franka_sim import BeanBag, SimulatedPanda
 from mintime.robots.safety import WorkspaceBox
 from mintime.robots.task import RobotTask, TaskOptions
 from mintime.robots.ur5 import arm_task, braking_limits, worst_on_path
+from mintime.runtime import one_line
 from mintime.values import number
 
 #: Table 2: 150 steps (6 s at 25 Hz).
@@ -131,8 +132,8 @@ def _connect_sdk(address: str) -> types.SimpleNamespace:
     try:
         panda = panda_py.Panda(address)
     except (RuntimeError, OSError) as error:
-        first = str(error).splitlines()[0] if str(error) else type(error).__name__
-        raise UserError(f"cannot reach the Franka Panda at {address}: {first}") from None
+        raise UserError(f"cannot reach the Franka Panda at {address}: {one_line(error)}"
+                        ) from None
     return types.SimpleNamespace(panda=panda, controllers=panda_py.controllers, fk=panda_py.fk,
                                  RobotMode=panda_py.libfranka.RobotMode)
 

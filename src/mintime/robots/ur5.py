@@ -65,6 +65,7 @@ from mintime.robots.device import RobotState, check_velocity
 from mintime.robots.safety import WATCHDOG_CYCLES, SafeDevice, SafetyLimits, WorkspaceBox
 from mintime.robots.task import MaskGoalTest, RobotTask, TaskOptions
 from mintime.robots.ur5_sim import SimulatedUR5
+from mintime.runtime import one_line
 from mintime.values import number
 
 #: Table 2: the min-time time limit, 150 steps (6 s at 25 Hz).
@@ -138,8 +139,7 @@ def _connect_sdk(address: str) -> types.SimpleNamespace:
         receive = rtde_receive.RTDEReceiveInterface(address)
     except (RuntimeError, OSError) as error:
         raise UserError(f"cannot reach the UR5 at {address} over RTDE: "
-                        f"{str(error).splitlines()[0] if str(error) else type(error).__name__}"
-                        ) from None
+                        f"{one_line(error)}") from None
     dashboard = None
     with contextlib.suppress(ImportError, RuntimeError, OSError):
         import dashboard_client

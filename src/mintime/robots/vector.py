@@ -60,6 +60,7 @@ from mintime.robots.device import RobotState, check_velocity
 from mintime.robots.safety import WATCHDOG_CYCLES, SafeDevice, SafetyLimits
 from mintime.robots.task import MaskGoalTest, RobotTask, TaskOptions
 from mintime.robots.vector_sim import VECTOR_TRACK, SimulatedVector
+from mintime.runtime import one_line
 from mintime.values import number
 
 #: Table 2: 300 steps (30 s at 10 Hz).
@@ -113,8 +114,8 @@ def _connect_sdk(serial: str) -> types.SimpleNamespace:
         robot = anki_vector.Robot(serial=serial or None, default_logging=False)
         robot.connect()
     except Exception as error:  # the SDK raises its own VectorException family, and OSErrors
-        first = str(error).splitlines()[0] if str(error) else type(error).__name__
-        raise UserError(f"cannot reach the Vector {serial or '(default)'}: {first}") from None
+        raise UserError(f"cannot reach the Vector {serial or '(default)'}: "
+                        f"{one_line(error)}") from None
     return types.SimpleNamespace(robot=robot, util=anki_vector.util)
 
 
