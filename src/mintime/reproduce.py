@@ -48,6 +48,7 @@ from typing import Any
 import numpy as np
 
 from mintime.errors import UserError
+from mintime.runtime import configure_torch
 from mintime.values import number, parse_integer
 
 STUDIES = ("formulations", "timeouts", "hits")
@@ -173,11 +174,9 @@ def _final_evaluation(settings: Settings, runs: Sequence[Path]) -> list[str]:
 
 def _evaluate_one(run: Path, snapshot: int, protocol: dict[str, int]) -> None:
     """One final evaluation in a worker process: physics and actor on one thread each."""
-    import torch
-
     from mintime.evaluate import write_evaluation
 
-    torch.set_num_threads(1)
+    configure_torch(1)
     write_evaluation(run, [snapshot], protocol["episodes"], protocol["episode_steps"],
                      seed=protocol["seed"], threads=1, echo=False)
 

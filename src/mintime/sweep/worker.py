@@ -1,0 +1,162 @@
+"""One run of a sweep, in a worker process: `run_one` trains, resumes or skips it.
+
+`run_one` is the worker function of both backends (a fresh `spawn`ed process per run with the
+local backend, a Ray task with the Ray backend), so one run's failure or crash fails that run
+only. A run directory is "new", "partial" (it has no summary.json: resume it from its newest
+checkpoint) or "done" (`run_state`); one that holds something else is refused.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+import sys
+import time
+import traceback
+from collections.abc import Iterator
+from pathlib import Path
+from types import ModuleType
+from typing import TYPE_CHECKING, Any
+
+from mintime.errors import TrainingDiverged, UserError
+from mintime.runtime import STOP_SIGNALS, configure_torch, one_line, stop_signals
+
+if TYPE_CHECKING:
+    from mintime.config import TrainConfig
+
+
+def trainer() -> ModuleType:
+    """Where the sweep's runs are trained: the module with `train`, `resume` and `check_task`
+    (imported when first used, so that importing the sweep imports no trainer)."""
+    from mintime import loop as module
+
+    return module
+
+
+def run_state(path: Path, config: TrainConfig) -> str:
+    """"new", "partial" (a run directory without summary.json) or "done"; UserError when the
+    path holds something else: not a run directory, or a run with another config."""
+    from mintime.config import load_config
+
+    if not path.exists():
+        return "new"
+    if not path.is_dir():
+        raise UserError(f"{path} is not a directory")
+    if not (path / "config.yaml").is_file():
+        if all(_leftover(p) for p in path.iterdir()):
+            return "new"  # killed while RunDir.create was making it
+        raise UserError(f"{path} exists and is not a run directory (no config.yaml); "
+                        f"move it away to rerun it")
+    saved = load_config(path / "config.yaml")
+    if config.time_limit == "auto" and saved.auto_time_limit is not None:
+        saved = saved.replace(time_limit="auto", auto_time_limit=None)  # --time-limit auto
+    if saved != config:
+        raise UserError(f"{path} holds a run with another config than the sweep's; move it "
+                        f"away to rerun it")
+    return "done" if (path / "summary.json").is_file() else "partial"
+
+
+def _leftover(path: Path) -> bool:
+    """What a run directory holds before its config.yaml: empty folders, a temporary file."""
+    return (path.is_dir() and not any(path.iterdir())) or path.name.endswith(".tmp")
+
+
+class _Stopped(Exception):
+    """A stop signal arrived while the run was not in its training loop."""
+
+
+def run_one(task: dict[str, Any]) -> dict[str, Any]:
+    """Train, resume or skip one run; the worker function of both backends. Never raises.
+
+    `task`: {"name", "run_dir", "log", "config" (a TrainConfig dict)}. Returns {"status",
+    "error", "traceback"}. Output goes to the log file. SIGINT / SIGTERM stop the run: inside
+    the training loop the Trainer checkpoints and returns; before or after it, `_Stopped`.
+    """
+    with _output_to(Path(task["log"])), _stop_on_signals():
+        print(f"=== {time.strftime('%Y-%m-%d %H:%M:%S')} {task['name']} on "
+              f"{socket.gethostname()} (pid {os.getpid()})", flush=True)
+        try:
+            status = _train_or_resume(task)
+        except (_Stopped, KeyboardInterrupt):
+            print("stopped before its training loop; rerun the sweep to continue", flush=True)
+            return {"status": "interrupted", "error": None, "traceback": None}
+        except Exception as error:
+            trace = traceback.format_exc()
+            print(trace, file=sys.stderr, flush=True)
+            return {"status": "failed", "error": error_line(error), "traceback": trace}
+        print(f"=== {status}", flush=True)
+        return {"status": status, "error": None, "traceback": None}
+
+
+def _train_or_resume(task: dict[str, Any]) -> str:
+    import torch
+
+    from mintime.config import TrainConfig
+
+    config = TrainConfig.from_dict(task["config"], source=task["name"])
+    if config.threads is None:
+        # N runs on N cores: one torch thread each (oversubscribed torch threads collapse).
+        configure_torch(1)
+    print(f"torch threads: {torch.get_num_threads()}", flush=True)
+    path = Path(task["run_dir"])
+    state = run_state(path, config)
+    if state == "done":
+        return "skipped"
+    if state == "partial":
+        print(f"resuming {path}", flush=True)
+        trainer().resume(path, quiet=True)
+        finished = "resumed"
+    else:
+        if path.exists():
+            for leftover in path.iterdir():  # of a run killed while being created
+                if leftover.is_dir():
+                    leftover.rmdir()
+                else:
+                    leftover.unlink()
+        print(f"starting {path}", flush=True)
+        trainer().train(config, path, quiet=True)
+        finished = "done"
+    # The Trainer returns 0 without summary.json when a signal stopped it (checkpointed).
+    return finished if (path / "summary.json").is_file() else "interrupted"
+
+
+def error_line(error: BaseException) -> str:
+    """A run's error as one line: the message of the user's errors and of a diverged run, the
+    type's name in front of anything else's (a bug, a driver's error)."""
+    return one_line(error, with_type=not isinstance(error, UserError | TrainingDiverged))
+
+
+@contextlib.contextmanager
+def _output_to(log: Path) -> Iterator[None]:
+    """Send this process's stdout and stderr (file descriptors 1 and 2, so native code's
+    output too) to `log`, appending; restore them afterwards (a Ray worker runs many tasks)."""
+    log.parent.mkdir(parents=True, exist_ok=True)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = os.dup(1), os.dup(2)
+    with open(log, "ab") as f:
+        os.dup2(f.fileno(), 1)
+        os.dup2(f.fileno(), 2)
+    try:
+        yield
+    finally:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        for fd, original in zip((1, 2), saved, strict=True):
+            os.dup2(original, fd)
+            os.close(original)
+
+
+@contextlib.contextmanager
+def _stop_on_signals() -> Iterator[None]:
+    """SIGINT / SIGTERM raise `_Stopped` (once) outside the Trainer's loop, which installs its
+    own handlers (checkpoint, then return) while it runs."""
+    def stop(signum: int) -> None:
+        for sig in STOP_SIGNALS:
+            signal.signal(sig, signal.SIG_IGN)  # the first signal is the one that counts
+        raise _Stopped(signal.Signals(signum).name)
+
+    with stop_signals(stop):
+        yield
