@@ -42,7 +42,7 @@ franka_env.py`` and ``reacher.yaml``):
   (default: only the simulated robot).
 
 ``robot="sim"`` (the default) gives the driver `SimulatedPanda`'s panda_py stand-in
-(`mintime.robots.sim_devices`); any other value is the robot's hostname / IP (panda_py imported
+(`mintime.robots.franka_sim`); any other value is the robot's hostname / IP (panda_py imported
 then: ``pip install mintime[franka]``).
 
 Tested (tests/test_robot_arms.py, on the simulated SDK in simulated time; no SDK installed, no
@@ -64,10 +64,11 @@ import numpy as np
 from mintime.envs.image_goals import FRANKA_VISUAL_REACHER_FRACTION
 from mintime.errors import UserError
 from mintime.robots.device import RobotState, check_velocity
+from mintime.robots.franka_sim import BeanBag, SimulatedPanda
 from mintime.robots.safety import WorkspaceBox
-from mintime.robots.sim_devices import BeanBag, SimulatedPanda
 from mintime.robots.task import RobotTask, TaskOptions
 from mintime.robots.ur5 import arm_task, braking_limits, worst_on_path
+from mintime.runtime import one_line
 from mintime.values import number
 
 #: Table 2: 150 steps (6 s at 25 Hz).
@@ -131,8 +132,8 @@ def _connect_sdk(address: str) -> types.SimpleNamespace:
     try:
         panda = panda_py.Panda(address)
     except (RuntimeError, OSError) as error:
-        first = str(error).splitlines()[0] if str(error) else type(error).__name__
-        raise UserError(f"cannot reach the Franka Panda at {address}: {first}") from None
+        raise UserError(f"cannot reach the Franka Panda at {address}: {one_line(error)}"
+                        ) from None
     return types.SimpleNamespace(panda=panda, controllers=panda_py.controllers, fk=panda_py.fk,
                                  RobotMode=panda_py.libfranka.RobotMode)
 

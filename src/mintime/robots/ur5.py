@@ -35,7 +35,7 @@ setup "Visual-UR5-min-time"):
   `auto_unlock` (default: only the simulated robot); a real robot wants a person to look first.
 
 ``robot="sim"`` (the default) gives the driver `SimulatedUR5`'s ur_rtde fakes
-(`mintime.robots.sim_devices`): the same `UR5Device` code runs, speedJ calls included. Any other
+(`mintime.robots.ur5_sim`): the same `UR5Device` code runs, speedJ calls included. Any other
 value is the robot's IP address; ur_rtde is imported then (``pip install mintime[ur5]``).
 With a real robot the target is drawn by `ScreenTarget` (a full-screen matplotlib window on the
 monitor, as ReLoD's MonitorTarget) and the camera is an OpenCV source (``camera=0``, a
@@ -63,8 +63,9 @@ from mintime.errors import UserError
 from mintime.robots.camera import make_camera
 from mintime.robots.device import RobotState, check_velocity
 from mintime.robots.safety import WATCHDOG_CYCLES, SafeDevice, SafetyLimits, WorkspaceBox
-from mintime.robots.sim_devices import SimulatedUR5
 from mintime.robots.task import MaskGoalTest, RobotTask, TaskOptions
+from mintime.robots.ur5_sim import SimulatedUR5
+from mintime.runtime import one_line
 from mintime.values import number
 
 #: Table 2: the min-time time limit, 150 steps (6 s at 25 Hz).
@@ -138,8 +139,7 @@ def _connect_sdk(address: str) -> types.SimpleNamespace:
         receive = rtde_receive.RTDEReceiveInterface(address)
     except (RuntimeError, OSError) as error:
         raise UserError(f"cannot reach the UR5 at {address} over RTDE: "
-                        f"{str(error).splitlines()[0] if str(error) else type(error).__name__}"
-                        ) from None
+                        f"{one_line(error)}") from None
     dashboard = None
     with contextlib.suppress(ImportError, RuntimeError, OSError):
         import dashboard_client
