@@ -21,7 +21,7 @@ from __future__ import annotations
 import itertools
 import re
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -84,7 +84,7 @@ def as_spec(spec: SweepSpec | Mapping[str, Any], source: str = "sweep") -> Sweep
     if extra:
         raise UserError(f"{source}: unknown key(s) {', '.join(map(str, extra))} "
                         f"(a sweep has base and grid)")
-    known = {f.name for f in fields(TrainConfig)} - set(RECORD_FIELDS)
+    known = set(TrainConfig.keys()) - set(RECORD_FIELDS)
     parts = {}
     for part in ("base", "grid"):
         value = data.get(part) or {}
