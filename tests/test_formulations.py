@@ -7,6 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from mintime.accounting import MinimumTimeAccount
+from mintime.errors import UserError
 from mintime.formulations import ContactReward, GuidingReward, MinimumTime
 from tests.scripted_env import ScriptedGoalEnv
 
@@ -45,6 +47,49 @@ def test_paper_example_three_timeouts_then_goal_in_25_steps():
         assert terminated == (t == 24) and not truncated
     assert info["task_episode"] == {"return": -385.0, "length": 385, "timeouts": 3,
                                     "env_steps": 325}
+
+
+def test_accounting_paper_example_step_by_step():
+    # The accumulator alone, one env step at a time: time limit 100, reset penalty 20, three
+    # timeouts, then the goal 25 steps into the fourth sub-episode: return -385, length 385.
+    account = MinimumTimeAccount(time_limit=100, reset_penalty=20)
+    events = []
+    for _ in range(3):
+        for _ in range(100):
+            events.append(account.record(False, 0))
+        assert events[-1] == (False, True) and not any(e[1] for e in events[-100:-1])
+        account.reset(0, keep_goal=True)
+    for t in range(25):
+        terminated, truncated = account.record(t == 24, 0)
+    assert (terminated, truncated) == (True, False)
+    assert account.summary(0) == {"return": -385.0, "length": 385, "timeouts": 3,
+                                  "env_steps": 325}
+    assert (account.steps[0], account.goals[0], account.total_timeouts[0]) == (385, 1, 3)
+    account.reset(0)  # a new task episode; the run's totals go on
+    assert account.summary(0) == {"return": 0.0, "length": 0, "timeouts": 0, "env_steps": 0}
+    assert account.steps[0] == 385
+
+
+def test_accounting_paper_example_in_blocks_and_lanes_are_independent():
+    # Lane 0 books the paper's example in blocks of env steps (as the hit diagnostic's fast
+    # path does); lane 1 reaches the goal after 7 steps; lane 2 sits idle. Each lane is its own.
+    account = MinimumTimeAccount(time_limit=100, reset_penalty=20, lanes=3)
+    lanes = np.array([0, 1])
+    reached, truncated = account.record([False, False], lanes, env_steps=[60, 6])
+    assert not reached.any() and not truncated.any()
+    reached, truncated = account.record([False, True], lanes, env_steps=[40, 1])
+    assert reached.tolist() == [False, True] and truncated.tolist() == [True, False]
+    account.reset(lanes, keep_goal=[True, False])
+    for _ in range(2):
+        assert account.record([False], [0], env_steps=[100])[1].tolist() == [True]
+        account.reset([0], keep_goal=True)
+    assert account.record([True], [0], env_steps=[25])[0].tolist() == [True]
+    np.testing.assert_array_equal(account.returns, [-385.0, 0.0, 0.0])
+    np.testing.assert_array_equal(account.length, [385, 0, 0])
+    np.testing.assert_array_equal(account.steps, [385, 7, 0])
+    np.testing.assert_array_equal(account.goals, [1, 1, 0])
+    np.testing.assert_array_equal(account.total_timeouts, [3, 0, 0])
+    np.testing.assert_array_equal(account.total_env_steps, [325, 7, 0])
 
 
 def test_timeout_reset_keeps_goal_and_goal_reset_draws_new_one():
@@ -151,12 +196,12 @@ def test_fixed_length_episode_that_never_reaches_goal():
     ],
 )
 def test_minimum_time_rejects_bad_parameters(kwargs, message):
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises(UserError, match=message):
         MinimumTime(ScriptedGoalEnv(), **kwargs)
 
 
 def test_fixed_length_rejects_bad_length():
-    with pytest.raises(ValueError, match="episode_length"):
+    with pytest.raises(UserError, match="episode_length"):
         GuidingReward(ScriptedGoalEnv(), episode_length=0)
 
 

@@ -13,9 +13,10 @@ import pytest
 from mintime import hits
 from mintime.cli import main
 from mintime.envs.dm_control_tasks import ReacherEnv
+from mintime.errors import UserError
 
 COUNTS = ("target_hits", "timeouts", "env_steps")
-# 3: many short sub-episodes (and resets); 130 > hits.CHUNK: a sub-episode spans uneven
+# 3: many short sub-episodes (and resets); 130 > hits.fast.CHUNK: a sub-episode spans uneven
 # chunks, and hits and the end of the budget fall inside chunks.
 GRID = {"time_limits": (3, 130), "seeds": 2, "steps": 2000}
 
@@ -52,7 +53,7 @@ def test_policies_are_the_papers():
     gaussian = hits.ActionStream("gaussian", 0, *unit).draw(1000)
     np.testing.assert_array_equal(gaussian, np.clip(e, -1, 1))
     assert 0.2 < np.mean(np.abs(gaussian) == 1.0) < 0.45  # N(0, 1) is clipped ~32% of the time
-    with pytest.raises(ValueError, match="unknown policy"):
+    with pytest.raises(UserError, match="unknown policy"):
         hits.ActionStream("greedy", 0, *unit)
 
 
@@ -83,21 +84,22 @@ def test_a_goal_keeping_reset_leaves_the_physics_state_of_a_full_reset(env_id):
         assert not np.array_equal(keep.get_state()["goal"], full.get_state()["goal"])
 
 
-def test_borderline_goal_tests_are_decided_by_the_env(monkeypatch):
-    """With a huge margin every near-target step is decided by `ReacherEnv.goal_reached` on
-    the batch's MuJoCo numbers: the counts stay those of the generic path."""
-    calls = []
-    goal_reached = ReacherEnv.goal_reached
-
-    def counting(self):
-        calls.append(1)
-        return goal_reached(self)
-
+def test_the_fast_path_decides_goals_with_the_envs_own_goal_test(monkeypatch):
+    """The fast path has no goal test of its own: every goal it counts is decided by
+    `ReacherEnv.goal_test` over the batch's MuJoCo numbers (many states per call), the very
+    code the env's `step` runs on one state; the counts stay those of the generic path."""
     plain = hits.count_hits("reacher-easy", **GRID, fast=False)
-    monkeypatch.setattr(ReacherEnv, "goal_reached", counting)
-    monkeypatch.setattr(hits, "BORDER_RTOL", 1.0)
+    batched_states = []
+    goal_test = ReacherEnv.goal_test
+
+    def counting(self, fields):
+        reached, distance = goal_test(self, fields)
+        batched_states.append(np.size(reached))
+        return reached, distance
+
+    monkeypatch.setattr(ReacherEnv, "goal_test", counting)
     fast = hits.count_hits("reacher-easy", **GRID, fast=True, threads=1)
-    assert len(calls) > 100
+    assert sum(n for n in batched_states if n > 1) >= fast.env_steps.sum()
     assert_same_counts(fast, plain)
 
 
@@ -121,7 +123,7 @@ def test_explicit_seeds_match_a_single_reference_run():
 def test_fast_path_is_used_where_it_exists():
     assert hits.count_hits("reacher-hard", (5,), 1, steps=50).fast
     assert not hits.count_hits("dot-reacher-easy", (5,), 1, steps=50).fast
-    with pytest.raises(ValueError, match="no fast path"):
+    with pytest.raises(UserError, match="no fast path"):
         hits.count_hits("dot-reacher-easy", (5,), 1, steps=50, fast=True)
 
 
@@ -170,11 +172,18 @@ def test_fast_path_accounting_without_hits():
 @pytest.mark.parametrize("bad", [
     {"time_limits": (0, 5)}, {"time_limits": ()}, {"time_limits": (2.5,)}, {"seeds": 0},
     {"seeds": [1, 1]}, {"steps": 0}, {"reset_penalty": -1}, {"policy": "greedy"},
-    {"env_id": "reacher-medium"}, {"env_kwargs": {"target_size": 2}},
 ])
-def test_bad_arguments_raise_value_error(bad):
+def test_bad_arguments_raise_user_error(bad):
     args = {"env_id": "reacher-easy", "time_limits": (5,), "seeds": 1, "steps": 10, **bad}
-    with pytest.raises(ValueError):
+    with pytest.raises(UserError):
+        hits.count_hits(**args)
+
+
+@pytest.mark.parametrize("bad", [{"env_id": "reacher-medium"}, {"env_kwargs": {"target_size": 2}}])
+def test_bad_env_arguments_raise(bad):
+    # The registry's errors (mintime.envs.registry: a UserError once it raises one).
+    args = {"env_id": "reacher-easy", "time_limits": (5,), "seeds": 1, "steps": 10, **bad}
+    with pytest.raises((UserError, ValueError)):
         hits.count_hits(**args)
 
 
@@ -231,7 +240,7 @@ def test_no_time_limit_meets_the_threshold_says_what_helps():
                   "time limits above the largest"):
         assert words in rec.message
     assert "never reached" in hits.recommend(make_result([[0, 0], [0, 0], [0, 0]])).message
-    with pytest.raises(ValueError, match="threshold"):
+    with pytest.raises(UserError, match="threshold"):
         hits.recommend(make_result([[0, 0], [0, 0], [0, 0]]), threshold=0)
 
 

@@ -67,7 +67,7 @@ def test_image_size_option_and_dtypes(env_id):
     listed = make(env_id, image_size=[20, 30])  # as `--env-kwargs image_size:20,30` gives it
     assert listed.observation_space["pixels"].shape == (9, 20, 30)
     for bad in (0, (10,), (10, -2), "big", (10.5, 10)):
-        with pytest.raises(ValueError, match="image_size"):
+        with pytest.raises(UserError, match="image_size"):
             make(env_id, image_size=bad)
 
 

@@ -28,6 +28,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from mintime.accounting import MinimumTimeAccount
 from mintime.envs.batched import put, take
 from mintime.errors import UserError
 from mintime.values import parse_integer
@@ -100,31 +101,29 @@ class MinimumTimeEpisodes:
 
 def minimum_time_rollout(policy: Policy, batch: Any, time_limit: int, reset_penalty: int,
                          cap: int = MIN_TIME_STEP_CAP) -> MinimumTimeEpisodes:
-    """One minimum-time task episode per lane, as `mintime.formulations.MinimumTime` runs it:
-    -1 per step, a goal-keeping reset and `reset_penalty` steps charged at each timeout, the
-    end at the goal; or the cap, `cap` env steps, after which the episode counts as failed
-    with the return it had."""
+    """One minimum-time task episode per lane, as `mintime.formulations.MinimumTime` runs it
+    (the same accounting, `mintime.accounting.MinimumTimeAccount`): -1 per step, a
+    goal-keeping reset and `reset_penalty` steps charged at each timeout, the end at the goal;
+    or the cap, `cap` env steps, after which the episode counts as failed with the return it
+    had."""
     n = batch.n
+    account = MinimumTimeAccount(time_limit, reset_penalty, lanes=n)
     obs = batch.reset(np.arange(n), keep_goal=False)
-    env_steps, sub_steps, timeouts = (np.zeros(n, dtype=np.int64) for _ in range(3))
     reached = np.zeros(n, dtype=bool)
     live = np.arange(n)
     while live.size:
         new_obs, hit, _ = batch.step(policy.act(take(obs, live), deterministic=True), live)
         put(obs, live, new_obs)
-        env_steps[live] += 1
-        sub_steps[live] += 1
+        _, timed_out = account.record(hit, live)
         reached[live] = hit
-        timed_out = ~hit & (sub_steps[live] >= time_limit)
-        timeouts[live[timed_out]] += 1
-        over = env_steps[live] >= cap
+        over = account.env_steps[live] >= cap
         restart = live[timed_out & ~over]
         if restart.size:
             put(obs, restart, batch.reset(restart, keep_goal=True))
-            sub_steps[restart] = 0
+            account.reset(restart, keep_goal=True)
         live = live[~hit & ~over]
-    returns = -(env_steps + reset_penalty * timeouts).astype(np.float64)
-    return MinimumTimeEpisodes(returns, env_steps, timeouts, reached)
+    return MinimumTimeEpisodes(account.returns, account.env_steps.copy(),
+                               account.timeouts.copy(), reached)
 
 
 @dataclass
@@ -242,10 +241,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def command(args: argparse.Namespace) -> int:
     import os
 
-    import torch
-
     from mintime.config import parse_env_kwargs
     from mintime.rundir import RunDir
+    from mintime.runtime import configure_torch
 
     scoring = args.formulation is not None
     episodes = parse_integer("--episodes", args.episodes or ("10" if scoring else "500"), 1)
@@ -254,8 +252,7 @@ def command(args: argparse.Namespace) -> int:
     threads = (parse_integer("--threads", args.threads, 1) if args.threads
                else os.cpu_count() or 1)
     extra = parse_env_kwargs(args.env_kwargs)
-    torch.set_num_threads(1)
-    torch.set_flush_denormal(True)
+    configure_torch(1)  # the command owns its process: the actor's products are too small
     run = RunDir.open(args.run_dir)
     config = run.config()
     steps = run.snapshot_steps()

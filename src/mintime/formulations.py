@@ -16,12 +16,12 @@ SB3's episode recorders own `info["episode"]`).
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
 from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
 
+from mintime.accounting import MinimumTimeAccount
 from mintime.envs.base import GoalEnv
 from mintime.values import integer
 
@@ -52,24 +52,6 @@ class Formulation(gym.Wrapper):
         raise NotImplementedError
 
 
-@dataclass
-class _MinimumTimeEpisode:
-    """Statistics of one task episode: from a new goal until it is reached."""
-
-    return_: float = 0.0
-    length: int = 0
-    timeouts: int = 0
-    env_steps: int = 0
-
-    def summary(self) -> dict[str, Any]:
-        return {
-            "return": self.return_,
-            "length": self.length,
-            "timeouts": self.timeouts,
-            "env_steps": self.env_steps,
-        }
-
-
 class MinimumTime(Formulation):
     """Reward -1 every step; the episode ends when the goal is reached.
 
@@ -94,51 +76,51 @@ class MinimumTime(Formulation):
         super().__init__(env)
         self.time_limit = integer("time_limit", time_limit, 1)
         self.reset_penalty = integer("reset_penalty", reset_penalty, 0)
-        self._episode = _MinimumTimeEpisode()
-        self._sub_episode_steps = 0
+        self._account = MinimumTimeAccount(self.time_limit, self.reset_penalty)
         self._timed_out = False
+
+    @property
+    def account(self) -> MinimumTimeAccount:
+        """The task episode's and the run's bookkeeping (read it; `step` and `reset` write it):
+        e.g. `account.steps[0]`, env steps plus reset penalties since this wrapper was made."""
+        return self._account
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[Any, dict[str, Any]]:
-        if self._timed_out and seed is None:
+        keep_goal = self._timed_out and seed is None
+        if keep_goal:
             obs, info = self.env.reset(options={**(options or {}), "keep_goal": True})
         else:
             obs, info = self.env.reset(seed=seed, options=options)
-            self._episode = _MinimumTimeEpisode()
-        self._sub_episode_steps = 0
+        self._account.reset(0, keep_goal=keep_goal)
         self._timed_out = False
         return obs, info
 
     def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
         obs, _, _, _, info = self.env.step(action)
-        self._sub_episode_steps += 1
-        episode = self._episode
-        episode.return_ -= 1.0
-        episode.length += 1
-        episode.env_steps += 1
-        terminated = bool(info["goal_reached"])
-        truncated = not terminated and self._sub_episode_steps >= self.time_limit
+        reached, timed_out = self._account.record(info["goal_reached"], 0)
+        terminated, truncated = bool(reached), bool(timed_out)
         if terminated:
-            info["task_episode"] = episode.summary()
-        elif truncated:
-            episode.timeouts += 1
-            episode.return_ -= self.reset_penalty
-            episode.length += self.reset_penalty
-            self._timed_out = True
+            info["task_episode"] = self._account.summary(0)
+        self._timed_out = self._timed_out or truncated
         info["timeout"] = truncated
         return obs, -1.0, terminated, truncated, info
 
     def _counters(self) -> dict[str, Any]:
+        episode = self._account.summary(0)
+        episode["return_"] = episode.pop("return")
         return {
-            "episode": asdict(self._episode),
-            "sub_episode_steps": self._sub_episode_steps,
+            "episode": episode,
+            "sub_episode_steps": int(self._account.sub_episode_steps[0]),
             "timed_out": self._timed_out,
         }
 
     def _restore_counters(self, counters: dict[str, Any]) -> None:
-        self._episode = _MinimumTimeEpisode(**counters["episode"])
-        self._sub_episode_steps = counters["sub_episode_steps"]
+        account, episode = self._account, counters["episode"]
+        account.timeouts[0] = episode["timeouts"]
+        account.env_steps[0] = episode["env_steps"]
+        account.sub_episode_steps[0] = counters["sub_episode_steps"]
         self._timed_out = counters["timed_out"]
 
 

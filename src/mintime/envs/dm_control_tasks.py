@@ -9,15 +9,7 @@ a goal-keeping reset, and an exact state capture for checkpoints.
 
 from __future__ import annotations
 
-import os
-import sys
-
-# Headless rendering by default on Linux without a display (EGL; Mesa renders on the CPU).
-# Set before dm_control is imported, which reads it once.
-if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
-    os.environ.setdefault("MUJOCO_GL", "egl")
-
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any, ClassVar
 
 import gymnasium as gym
@@ -30,20 +22,37 @@ from mintime.envs.base import (
     GoalEnv,
     check_action,
     keep_goal_requested,
+    row_norms,
     unknown_goal_parameter,
 )
+from mintime.envs.batched import BatchPhysics, ResetStream
+from mintime.errors import UserError
 from mintime.values import number
 
 # mj_getState signature covering everything mj_step reads: time, qpos, qvel, act,
 # warm-start accelerations, controls and applied forces. Restoring it continues bit-exactly.
-_FULL_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
+FULL_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
+
+#: MuJoCo data as the goal tests and observations read it: field name -> array, with any
+#: leading axes (none: one state; (lanes,) or (lanes, steps): a batch of states).
+Fields = Mapping[str, np.ndarray]
 
 
 class DMControlGoalEnv(GoalEnv):
-    """A dm_control physics + task pair stepped at the task's control timestep."""
+    """A dm_control physics + task pair stepped at the task's control timestep.
+
+    A subclass writes its observation and its goal test once, over MuJoCo data given as
+    `Fields` (`observe`, `goal_test`): the env's own `step` passes its live data, the batched
+    engine (`mintime.envs.batched`) the data of many simulations, through the same code.
+    """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 50}
     control_timestep: float = 0.02
+    #: The MuJoCo data fields `observe` and `goal_test` read; those `goal_test` reads.
+    fields: ClassVar[tuple[str, ...]] = ()
+    goal_fields: ClassVar[tuple[str, ...]] = ()
+    #: The model field the goal lives in (None: the goal moves with the physics), and where.
+    goal_model_field: ClassVar[str | None] = None
 
     def __init__(
         self,
@@ -53,7 +62,7 @@ class DMControlGoalEnv(GoalEnv):
         render_mode: str | None = None,
     ) -> None:
         if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+            raise UserError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.render_mode = render_mode
         self.physics = physics
         self._make_task = make_task
@@ -61,7 +70,9 @@ class DMControlGoalEnv(GoalEnv):
         self._n_sub_steps = round(self.control_timestep / physics.model.opt.timestep)
         data = physics.data.ptr
         # Views into MuJoCo's arrays (the memory stays put across mj_resetData).
-        self._qpos, self._qvel, self._ctrl = data.qpos, data.qvel, data.ctrl
+        self._ctrl = data.ctrl
+        self._fields = {name: getattr(data, name) for name in self.fields}
+        self._goal_index: tuple[Any, ...] = ()
         nu = physics.model.nu
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(nu,), dtype=np.float32)
         self._has_reset = False
@@ -79,23 +90,67 @@ class DMControlGoalEnv(GoalEnv):
             if goal is not None:
                 self._set_goal(goal)
         self._has_reset = True
-        return self._observation(), self._info()
+        return self.observe(self._fields), self._info()
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         self._ctrl[:] = check_action(action, self.action_space.shape)
         self.physics.step(self._n_sub_steps)
         info = self._info()
-        return self._observation(), float(info["goal_reached"]), False, False, info
+        return self.observe(self._fields), float(info["goal_reached"]), False, False, info
 
     def render(self) -> np.ndarray | None:
         if self.render_mode != "rgb_array":
             return None
         return self.physics.render(height=240, width=320, camera_id=0)
 
+    # -- the goal test, over arrays --------------------------------------------------------
+    def observe(self, fields: Fields) -> np.ndarray:
+        """The observation (float32) of the states in `fields`."""
+        raise NotImplementedError
+
+    def goal_test(self, fields: Fields) -> tuple[np.ndarray, np.ndarray]:
+        """(goal_reached, goal_distance) of the states in `fields`, arrays of their leading
+        shape (0-d for one state)."""
+        raise NotImplementedError
+
+    def observation(self) -> np.ndarray:
+        """The observation of the current state."""
+        return self.observe(self._fields)
+
+    def goal_reached(self) -> bool:
+        return bool(self.goal_test(self._fields)[0])
+
+    def goal_distance(self) -> float:
+        return float(self.goal_test(self._fields)[1])
+
+    def _info(self) -> dict[str, Any]:
+        reached, distance = self.goal_test(self._fields)
+        return {"goal_reached": bool(reached), "goal_distance": float(distance)}
+
+    # -- the batched engine's view ---------------------------------------------------------
+    def batch_physics(self) -> BatchPhysics:
+        """What `mintime.envs.batched` needs to step many lanes of this task at once.
+
+        This env becomes the lanes' scratch env: it draws their resets (`reset_stream`), its
+        model (set up by a first reset, e.g. the reacher's target size) is the batch's.
+        """
+        if not self._has_reset:
+            self.reset()
+        return BatchPhysics(
+            model=self.physics.model.ptr, substeps=self._n_sub_steps, state_spec=FULL_STATE,
+            fields=self.fields, goal_fields=self.goal_fields, observe=self.observe,
+            goal_test=self.goal_test, goal_model_field=self.goal_model_field,
+            goal_index=self._goal_index, reset_stream=self.reset_stream)
+
+    def reset_stream(self, seed: int) -> ResetStream:
+        """The resets the env built with ``seed=seed`` would draw, in order (its own task and
+        RNG), each drawn through this env: (physics state, goal) at a time."""
+        return _SeededResets(self, seed)
+
     # -- checkpoints -----------------------------------------------------------------------
     def get_state(self) -> dict[str, Any]:
         return {
-            "physics": self.physics.get_state(_FULL_STATE),
+            "physics": self.physics.get_state(FULL_STATE),
             "goal": self._get_goal(),
             "random": self.task.random.get_state(),
             "has_reset": self._has_reset,
@@ -104,21 +159,41 @@ class DMControlGoalEnv(GoalEnv):
     def set_state(self, state: dict[str, Any]) -> None:
         self.task.random.set_state(state["random"])
         self._set_goal(state["goal"])
-        self.physics.set_state(state["physics"], _FULL_STATE)
+        self.physics.set_state(state["physics"], FULL_STATE)
         # dm_control's step leaves mj_step1's position/velocity stage computed for the
         # current state; recompute it so the next step continues exactly.
         mujoco.mj_step1(self.physics.model.ptr, self.physics.data.ptr)
         self._has_reset = state["has_reset"]
 
-    # -- task specifics --------------------------------------------------------------------
-    def _observation(self) -> np.ndarray:
-        raise NotImplementedError
-
+    # -- the goal, a model field -----------------------------------------------------------
     def _get_goal(self) -> np.ndarray:
-        raise NotImplementedError
+        if self.goal_model_field is None:
+            return np.zeros(0)
+        return getattr(self.physics.model.ptr, self.goal_model_field)[self._goal_index].copy()
 
     def _set_goal(self, goal: np.ndarray) -> None:
-        raise NotImplementedError
+        if self.goal_model_field is not None:
+            getattr(self.physics.model.ptr, self.goal_model_field)[self._goal_index] = goal
+
+
+class _SeededResets:
+    """The resets of the env built with one seed, drawn through another env of the task."""
+
+    def __init__(self, env: DMControlGoalEnv, seed: int) -> None:
+        self._env = env
+        self._task = env._make_task(np.random.RandomState(seed))
+        self._size = mujoco.mj_stateSize(env.physics.model.ptr, FULL_STATE)
+
+    def draw(self) -> tuple[np.ndarray, np.ndarray]:
+        env = self._env
+        own, env.task = env.task, self._task
+        try:
+            env.reset()  # a new goal; a goal-keeping reset draws the same physics state
+        finally:
+            env.task = own
+        state = np.empty(self._size)
+        mujoco.mj_getState(env.physics.model.ptr, env.physics.data.ptr, state, FULL_STATE)
+        return state, env._get_goal()
 
 
 def _velocity_tolerance(value: Any) -> np.ndarray | None:
@@ -128,11 +203,11 @@ def _velocity_tolerance(value: Any) -> np.ndarray | None:
     try:
         tol = np.broadcast_to(np.asarray(value, dtype=np.float64), (2,)).copy()
     except (TypeError, ValueError):
-        raise ValueError(
+        raise UserError(
             f"velocity_tolerance must be None, a number or two numbers, got {value!r}"
         ) from None
     if not np.all(np.isfinite(tol)) or np.any(tol <= 0):
-        raise ValueError(f"velocity_tolerance must be positive, got {value!r}")
+        raise UserError(f"velocity_tolerance must be positive, got {value!r}")
     return tol
 
 
@@ -149,6 +224,10 @@ class ReacherEnv(DMControlGoalEnv):
     goal-keeping reset keeps the target's size as well as its place.
     """
 
+    fields = ("qpos", "qvel", "geom_xpos")
+    goal_fields = ("geom_xpos", "qvel")
+    goal_model_field = "geom_pos"  # the target's centre: geom_pos[target, :2]
+
     def __init__(
         self,
         target_size: float,
@@ -157,7 +236,7 @@ class ReacherEnv(DMControlGoalEnv):
         render_mode: str | None = None,
     ) -> None:
         if not target_size > 0:
-            raise ValueError(f"target_size must be positive, got {target_size!r}")
+            raise UserError(f"target_size must be positive, got {target_size!r}")
         self.target_size = float(target_size)
         self.velocity_tolerance = _velocity_tolerance(velocity_tolerance)
         physics = reacher.Physics.from_xml_string(*reacher.get_model_and_assets())
@@ -170,8 +249,7 @@ class ReacherEnv(DMControlGoalEnv):
         model = physics.model.ptr
         self._target = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "target")
         self._finger = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "finger")
-        self._geom_xpos = physics.data.ptr.geom_xpos
-        self._geom_pos = model.geom_pos
+        self._goal_index = (self._target, slice(0, 2))
         self._geom_size = model.geom_size
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(6,), dtype=np.float32)
 
@@ -204,36 +282,25 @@ class ReacherEnv(DMControlGoalEnv):
             self.task._target_size = state["goal_target_size"]
             self._geom_size[self._target, 0] = state["goal_target_size"]
 
-    def finger_to_target(self) -> np.ndarray:
-        """Vector from the fingertip to the target centre in the arm's plane."""
-        return self._geom_xpos[self._target, :2] - self._geom_xpos[self._finger, :2]
+    def finger_to_target(self, fields: Fields | None = None) -> np.ndarray:
+        """Vector from the fingertip to the target centre in the arm's plane (of the current
+        state, or of each state in `fields`)."""
+        xpos = (self._fields if fields is None else fields)["geom_xpos"]
+        return xpos[..., self._target, :2] - xpos[..., self._finger, :2]
 
-    def goal_distance(self) -> float:
-        return float(np.linalg.norm(self.finger_to_target()))
-
-    def goal_reached(self) -> bool:
-        # dm_control's own test: reward tolerance(dist, bounds=(0, r_target + r_finger)) == 1.
+    def goal_test(self, fields: Fields) -> tuple[np.ndarray, np.ndarray]:
+        # dm_control's own test: reward tolerance(dist, bounds=(0, r_target + r_finger)) == 1;
+        # with a velocity tolerance also |qvel| <= tolerance, joint by joint.
         radii = self._geom_size[self._target, 0] + self._geom_size[self._finger, 0]
-        if not self.goal_distance() <= radii:
-            return False
-        tol = self.velocity_tolerance
-        return tol is None or bool(np.all(np.abs(self._qvel) <= tol))
+        distance = row_norms(self.finger_to_target(fields))
+        reached = distance <= radii
+        if self.velocity_tolerance is not None:
+            reached &= np.all(np.abs(fields["qvel"]) <= self.velocity_tolerance, axis=-1)
+        return reached, distance
 
-    def _observation(self) -> np.ndarray:
-        obs = np.empty(6, dtype=np.float32)
-        obs[0:2] = self._qpos
-        obs[2:4] = self.finger_to_target()
-        obs[4:6] = self._qvel
-        return obs
-
-    def _get_goal(self) -> np.ndarray:
-        return self._geom_pos[self._target, :2].copy()
-
-    def batch_view(self, batch: Any) -> _ReacherBatchView:
-        return _ReacherBatchView(self, batch)
-
-    def _set_goal(self, goal: np.ndarray) -> None:
-        self._geom_pos[self._target, :2] = goal
+    def observe(self, fields: Fields) -> np.ndarray:
+        parts = (fields["qpos"], self.finger_to_target(fields), fields["qvel"])
+        return np.concatenate(parts, axis=-1, dtype=np.float32)
 
 
 class BallInCupEnv(DMControlGoalEnv):
@@ -243,6 +310,9 @@ class BallInCupEnv(DMControlGoalEnv):
     The goal (the cup) moves with the cup, so a goal-keeping reset is a plain reset.
     """
 
+    fields = ("qpos", "qvel", "xpos", "site_xpos")
+    goal_fields = ("xpos", "site_xpos")
+
     def __init__(self, seed: int | None = None, render_mode: str | None = None) -> None:
         physics = ball_in_cup.Physics.from_xml_string(*ball_in_cup.get_model_and_assets())
         super().__init__(physics, lambda random: ball_in_cup.BallInCup(random=random), seed,
@@ -251,104 +321,21 @@ class BallInCupEnv(DMControlGoalEnv):
         self._target = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "target")
         self._ball = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "ball")
         ball_geom = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "ball")
-        self._site_xpos = physics.data.ptr.site_xpos
-        self._xpos = physics.data.ptr.xpos
         # dm_control's in_target(): |ball - target| < target half-size - ball radius, in x and z.
         ball_radius = model.geom_size[ball_geom, 0]
         self._inner_half_size = model.site_size[self._target, [0, 2]] - ball_radius
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(8,), dtype=np.float32)
 
-    def ball_to_target(self) -> np.ndarray:
-        return self._site_xpos[self._target, [0, 2]] - self._xpos[self._ball, [0, 2]]
+    def ball_to_target(self, fields: Fields | None = None) -> np.ndarray:
+        """Vector from the ball to the cup's target site, (x, z)."""
+        f = self._fields if fields is None else fields
+        return (f["site_xpos"][..., self._target, :][..., [0, 2]]
+                - f["xpos"][..., self._ball, :][..., [0, 2]])
 
-    def goal_distance(self) -> float:
-        return float(np.linalg.norm(self.ball_to_target()))
+    def goal_test(self, fields: Fields) -> tuple[np.ndarray, np.ndarray]:
+        offset = self.ball_to_target(fields)
+        reached = np.all(np.abs(offset) < self._inner_half_size, axis=-1)
+        return reached, row_norms(offset)
 
-    def goal_reached(self) -> bool:
-        return bool(np.all(np.abs(self.ball_to_target()) < self._inner_half_size))
-
-    def _observation(self) -> np.ndarray:
-        obs = np.empty(8, dtype=np.float32)
-        obs[0:4] = self._qpos
-        obs[4:8] = self._qvel
-        return obs
-
-    def _get_goal(self) -> np.ndarray:
-        return np.zeros(0)
-
-    def batch_view(self, batch: Any) -> _BallInCupBatchView:
-        return _BallInCupBatchView(self, batch)
-
-    def _set_goal(self, goal: np.ndarray) -> None:
-        pass
-
-
-# -- the same quantities over a mujoco.batch.Batch (mintime.envs.batched) ----------------------
-def _row_norms(d: np.ndarray) -> np.ndarray:
-    """np.linalg.norm of each row, bit for bit: the 1-D norm is sqrt(dot(x, x)) on BLAS, which
-    rounds differently from an elementwise sum of squares; a batched matmul rounds as it does."""
-    return np.sqrt(np.matmul(d[:, None, :], d[:, :, None])[:, 0, 0])
-
-
-class _ReacherBatchView:
-    """ReacherEnv's observation, goal distance and goal test for many simulations at once."""
-
-    def __init__(self, env: ReacherEnv, batch: Any) -> None:
-        self._target, self._finger = env._target, env._finger
-        self._radii = env._geom_size[env._target, 0] + env._geom_size[env._finger, 0]
-        self._tolerance = env.velocity_tolerance
-        self._goal_pos = batch.expand("geom_pos")
-        self._qpos, self._qvel = batch.bind("qpos"), batch.bind("qvel")
-        self._geom_xpos = batch.bind("geom_xpos")
-
-    def set_goal(self, sim: int, goal: np.ndarray) -> None:
-        self._goal_pos[sim, self._target, :2] = goal
-
-    def _finger_to_target(self, ids: np.ndarray) -> np.ndarray:
-        xpos = self._geom_xpos[ids]
-        return xpos[:, self._target, :2] - xpos[:, self._finger, :2]
-
-    def observation(self, ids: np.ndarray) -> np.ndarray:
-        obs = np.empty((len(ids), 6), dtype=np.float32)
-        obs[:, 0:2] = self._qpos[ids]
-        obs[:, 2:4] = self._finger_to_target(ids)
-        obs[:, 4:6] = self._qvel[ids]
-        return obs
-
-    def goal_distance(self, ids: np.ndarray) -> np.ndarray:
-        return _row_norms(self._finger_to_target(ids))
-
-    def goal_reached(self, ids: np.ndarray) -> np.ndarray:
-        reached = self.goal_distance(ids) <= self._radii
-        if self._tolerance is not None:
-            reached &= np.all(np.abs(self._qvel[ids]) <= self._tolerance, axis=1)
-        return reached
-
-
-class _BallInCupBatchView:
-    """BallInCupEnv's observation, goal distance and goal test for many simulations at once."""
-
-    def __init__(self, env: BallInCupEnv, batch: Any) -> None:
-        self._target, self._ball = env._target, env._ball
-        self._inner_half_size = env._inner_half_size
-        self._qpos, self._qvel = batch.bind("qpos"), batch.bind("qvel")
-        self._site_xpos, self._xpos = batch.bind("site_xpos"), batch.bind("xpos")
-
-    def set_goal(self, sim: int, goal: np.ndarray) -> None:
-        del sim, goal  # the goal moves with the cup
-
-    def _ball_to_target(self, ids: np.ndarray) -> np.ndarray:
-        return (self._site_xpos[ids][:, self._target][:, [0, 2]]
-                - self._xpos[ids][:, self._ball][:, [0, 2]])
-
-    def observation(self, ids: np.ndarray) -> np.ndarray:
-        obs = np.empty((len(ids), 8), dtype=np.float32)
-        obs[:, 0:4] = self._qpos[ids]
-        obs[:, 4:8] = self._qvel[ids]
-        return obs
-
-    def goal_distance(self, ids: np.ndarray) -> np.ndarray:
-        return _row_norms(self._ball_to_target(ids))
-
-    def goal_reached(self, ids: np.ndarray) -> np.ndarray:
-        return np.all(np.abs(self._ball_to_target(ids)) < self._inner_half_size, axis=1)
+    def observe(self, fields: Fields) -> np.ndarray:
+        return np.concatenate((fields["qpos"], fields["qvel"]), axis=-1, dtype=np.float32)

@@ -17,7 +17,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from mintime.envs.base import GoalEnv, check_action
+from mintime.envs.base import GoalEnv, check_action, row_norms
+from mintime.errors import UserError
 
 DT = 0.2
 #: Share of its speed the point keeps, reversed, when it hits a wall.
@@ -31,7 +32,7 @@ class DotReacherEnv(GoalEnv):
         self, pos_tolerance: float, vel_tolerance: float, seed: int | None = None
     ) -> None:
         if not pos_tolerance > 0 or not vel_tolerance > 0:
-            raise ValueError(
+            raise UserError(
                 f"pos_tolerance and vel_tolerance must be positive, got "
                 f"{pos_tolerance!r}, {vel_tolerance!r}"
             )
@@ -66,14 +67,22 @@ class DotReacherEnv(GoalEnv):
         info = self._info()
         return self._observation(), float(info["goal_reached"]), False, False, info
 
+    def goal_test(self, pos: np.ndarray, vel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(goal_reached, goal_distance) of positions and velocities, (..., 2) each: the
+        point within the per-axis position and velocity tolerances of the origin."""
+        reached = (np.all(np.abs(pos) <= self.pos_tolerance, axis=-1)
+                   & np.all(np.abs(vel) <= self.vel_tolerance, axis=-1))
+        return reached, row_norms(pos)
+
     def goal_distance(self) -> float:
-        return float(np.linalg.norm(self._pos))
+        return float(self.goal_test(self._pos, self._vel)[1])
 
     def goal_reached(self) -> bool:
-        return bool(
-            np.all(np.abs(self._pos) <= self.pos_tolerance)
-            and np.all(np.abs(self._vel) <= self.vel_tolerance)
-        )
+        return bool(self.goal_test(self._pos, self._vel)[0])
+
+    def _info(self) -> dict[str, Any]:
+        reached, distance = self.goal_test(self._pos, self._vel)
+        return {"goal_reached": bool(reached), "goal_distance": float(distance)}
 
     def _observation(self) -> np.ndarray:
         return np.concatenate([self._pos, self._vel]).astype(np.float32)

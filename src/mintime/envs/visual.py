@@ -29,8 +29,10 @@ Default image sizes (H, W), set with the env option ``image_size=(H, W)``:
 Another size keeps the framed region whole (the camera backs off until both its width and its
 height fit), so the scale in pixels per metre follows the image size.
 
-MuJoCo picks its GL backend when it is first imported; `mintime.envs` (imported before this
-module) makes it EGL on a Linux machine without a display unless MUJOCO_GL says otherwise.
+MuJoCo picks its GL backend (MUJOCO_GL) when it is first imported. The library leaves that
+choice to its caller: the CLI makes it EGL on a Linux machine without a display unless
+MUJOCO_GL says otherwise; a script sets it before it imports mintime. Without a usable GL
+context, making a renderer fails with a message saying so.
 """
 
 from __future__ import annotations
@@ -45,6 +47,7 @@ import mujoco
 import numpy as np
 
 from mintime.envs.base import GoalEnv
+from mintime.errors import UserError
 from mintime.values import integer
 
 #: Frames per observation (a stack of 3, as in the paper's pixel tasks).
@@ -68,7 +71,7 @@ def image_size_option(value: Any) -> tuple[int, int]:
     try:
         height, width = value
     except (TypeError, ValueError):
-        raise ValueError(f"image_size must be (height, width), got {value!r}") from None
+        raise UserError(f"image_size must be (height, width), got {value!r}") from None
     return integer("image_size height", height, 1), integer("image_size width", width, 1)
 
 
@@ -135,7 +138,7 @@ class SceneRenderer:
         try:
             self._renderer = mujoco.Renderer(model, height=height, width=width)
         except mujoco.FatalError as error:
-            raise RuntimeError(
+            raise UserError(
                 f"MuJoCo could not make a GL context ({error}; MUJOCO_GL="
                 f"{os.environ.get('MUJOCO_GL')!r}). Without a display, set MUJOCO_GL=egl "
                 f"(or osmesa) before mujoco is first imported.") from error
@@ -215,7 +218,7 @@ class PixelGoalEnv(GoalEnv):
         ``obs["prev_action"]`` (zeros after a reset; Appendix A.2 feeds it to the robots'
         networks), or 0 for none."""
         if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+            raise UserError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.render_mode = render_mode
         height, width = image_size
         self.image_size = (height, width)
@@ -276,7 +279,7 @@ class PixelGoalEnv(GoalEnv):
         self._set_task_state(state["task"])
         frames = np.asarray(state["frames"], dtype=np.uint8)
         if frames.shape != self._frames.shape:
-            raise ValueError(f"the state's frames have shape {frames.shape}; this env's "
+            raise UserError(f"the state's frames have shape {frames.shape}; this env's "
                              f"frame stack is {self._frames.shape}")
         self._frames.stack = frames.copy()
         if self._prev_action is not None:
@@ -379,7 +382,7 @@ class VisualTaskEnv(PixelGoalEnv):
 
     def _set_task_state(self, state: dict[str, Any]) -> None:
         self.task_env.set_state(state)
-        self._state_obs = self.task_env._observation()
+        self._state_obs = self.task_env.observation()
 
 
 def visual_reacher(target_size: float, image_size: Any = REACHER_IMAGE_SIZE,
