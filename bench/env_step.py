@@ -11,12 +11,16 @@ alike. The issue's bar: the wrapper stack costs at most 15% (ratio >= 0.87).
 from __future__ import annotations
 
 import argparse
+import os
 import time
 import warnings
 
 import numpy as np
 
 warnings.filterwarnings("ignore")
+# A script owns its process: headless MuJoCo rendering (EGL) unless MUJOCO_GL says otherwise,
+# set before anything imports mujoco (the library leaves it to its caller).
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 import mintime  # noqa: E402
 

@@ -19,6 +19,7 @@ rate at --episodes.
 from __future__ import annotations
 
 import argparse
+import os
 import time
 import warnings
 
@@ -26,6 +27,9 @@ import numpy as np
 import torch
 
 warnings.filterwarnings("ignore")
+# A script owns its process: headless MuJoCo rendering (EGL) unless MUJOCO_GL says otherwise,
+# set before anything imports mujoco (the library leaves it to its caller).
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 from mintime.agents.sac import SAC, SACConfig  # noqa: E402
 from mintime.envs.batched import EnvList, make_batch  # noqa: E402

@@ -32,6 +32,9 @@ import numpy as np
 import torch
 
 warnings.filterwarnings("ignore")
+# A script owns its process: headless MuJoCo rendering (EGL) unless MUJOCO_GL says otherwise,
+# set before anything imports mujoco (the library leaves it to its caller).
+os.environ.setdefault("MUJOCO_GL", "egl")
 torch.set_num_threads(1)
 
 import mintime  # noqa: E402

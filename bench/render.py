@@ -21,14 +21,17 @@ The required ratio mintime / dm_control is >= 5.
 from __future__ import annotations
 
 import argparse
+import os
 import time
 import warnings
 
 import numpy as np
 
 warnings.filterwarnings("ignore")
+# A script owns its process: headless MuJoCo rendering (EGL) unless MUJOCO_GL says otherwise,
+# set before anything imports mujoco (the library leaves it to its caller).
+os.environ.setdefault("MUJOCO_GL", "egl")
 
-# mintime sets MUJOCO_GL=egl (headless) before anything imports mujoco.
 import mintime  # noqa: E402
 from mintime.envs.visual import SceneRenderer, latest_frame  # noqa: E402
 

@@ -438,16 +438,40 @@ def test_plot_y_columns_are_episode_columns():
     assert plots.EVAL_Y == ("eval-guiding", "eval-contact", "eval-min-time")
     assert plots.EVAL_FORMULATIONS == SCORED_FORMULATIONS
     assert set(plots.EVAL_CSV_COLUMNS) <= set(EVAL_COLUMNS)
+    assert set(plots.HITS_CSV_COLUMNS) <= set(hits.CSV_COLUMNS)
+
+
+def test_figures_leave_the_process_alone(tmp_path):
+    # Plotting (a training run's learning curve, the hits figure) neither picks matplotlib's
+    # backend nor loads pyplot, and mintime.plots does not load mintime.hits.
+    import subprocess
+    import sys
+
+    episodes = tmp_path / "episodes.csv"
+    episodes.write_text("step,return\n10,-10\n30,-20\n")
+    code = f"""
+import sys
+import matplotlib
+from mintime import plots
+assert "mintime.hits" not in sys.modules
+backend = matplotlib.rcParams._get_backend_or_none()
+assert plots.learning_curve(__import__("pathlib").Path({str(episodes)!r}),
+                            __import__("pathlib").Path({str(tmp_path / "c.png")!r}), "t")
+assert "matplotlib.pyplot" not in sys.modules, "pyplot was imported"
+assert matplotlib.rcParams._get_backend_or_none() == backend, "the backend was changed"
+"""
+    subprocess.run([sys.executable, "-c", code], check=True)
+    assert (tmp_path / "c.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_legend_says_n_and_the_interval(sweep, tmp_path, monkeypatch):
     legends = []
     render = plots._render
 
-    def capture(plt, fig, out):
+    def capture(fig, out):
         legends.extend(t.get_text() for ax in fig.axes if ax.get_legend()
                        for t in ax.get_legend().get_texts())
-        return render(plt, fig, out)
+        return render(fig, out)
 
     monkeypatch.setattr(plots, "_render", capture)
     plots.curves([sweep], "return", "formulation", tmp_path / "c.png")

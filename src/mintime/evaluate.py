@@ -298,7 +298,8 @@ def write_evaluation(run_dir: str | Path, snapshots: list[int] | None = None, ep
                      env_kwargs: dict[str, Any] | None = None, echo: bool = True) -> Path:
     """Steps to goal and steps on goal of a run's snapshots (default: the newest) into its
     `evaluation.csv`, replacing the file; a summary per snapshot on stdout when `echo`."""
-    from mintime.rundir import RunDir, atomic_write_text
+    from mintime.files import atomic_write_text
+    from mintime.rundir import RunDir
     from mintime.stats import mean_ci95
 
     def say(text: str) -> None:
@@ -344,7 +345,7 @@ def _score_snapshots(run: Any, config: Any, chosen: list[int], names: tuple[str,
                      episodes: int, seed: int, threads: int, extra: dict[str, Any]) -> int:
     """Cross-formulation scores of each chosen snapshot into eval.csv: rows of the same step
     and formulation are replaced, the others kept."""
-    from mintime.rundir import read_csv, write_csv
+    from mintime.files import read_csv, write_csv
 
     path = run.path / "eval.csv"
     kept = read_csv(path) if path.is_file() else []

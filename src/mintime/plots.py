@@ -40,6 +40,8 @@ from typing import Any
 import numpy as np
 
 from mintime.errors import UserError
+from mintime.figures import figure_bytes, new_figure
+from mintime.files import atomic_write_bytes
 
 #: Points of a curve's common step grid (fewer when the runs span fewer steps).
 GRID_POINTS = 100
@@ -57,6 +59,8 @@ CSV_COLUMNS = ("group", "x", "n", "mean", "ci_low", "ci_high")
 #: The columns of `eval.csv` (one row per evaluation step and scored formulation, written by
 #: training with --eval-every and by `mintime evaluate --formulation`) the eval curves read.
 EVAL_CSV_COLUMNS = ("step", "formulation", "return_mean")
+#: The columns of `hits.csv` (written by `mintime hits`) the hit histogram reads.
+HITS_CSV_COLUMNS = ("env", "time_limit", "seed", "target_hits")
 FIGURE_SUFFIXES = (".png", ".pdf", ".svg")
 
 _Y_LABELS = {
@@ -66,15 +70,6 @@ _Y_LABELS = {
     "steps_to_goal": "steps to goal",
     "steps_on_goal": "steps on goal",
 }
-
-
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
 
 
 def rolling_mean(values: np.ndarray, window: int) -> np.ndarray:
@@ -87,15 +82,14 @@ def rolling_mean(values: np.ndarray, window: int) -> np.ndarray:
 
 def learning_curve(episodes_csv: Path, out_png: Path, title: str, window: int = 20) -> bool:
     """Return per task episode against `step`, with a rolling mean. False if no episodes."""
-    from mintime.rundir import read_csv
+    from mintime.files import read_csv
 
     rows = read_csv(episodes_csv)
     if not rows:
         return False
     step = np.array([float(r["step"]) for r in rows])
     ret = np.array([float(r["return"]) for r in rows])
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(7, 4), dpi=100)
+    fig, ax = new_figure((7, 4), dpi=100)
     ax.plot(step, ret, ".", alpha=0.25, label="task episode")
     ax.plot(step, rolling_mean(ret, window), "-", lw=2, label=f"mean of last {window}")
     ax.set_xlabel("step (env steps + reset penalties)")
@@ -104,10 +98,7 @@ def learning_curve(episodes_csv: Path, out_png: Path, title: str, window: int = 
     ax.legend(loc="lower right")
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    tmp = out_png.with_name(out_png.name + ".tmp.png")
-    fig.savefig(tmp)
-    plt.close(fig)
-    tmp.replace(out_png)
+    atomic_write_bytes(out_png, figure_bytes(fig, "png"))
     return True
 
 
@@ -332,8 +323,7 @@ def curves(run_dirs: Sequence[Path], y: str, group: str, out_png: Path,
                      for x, m, lo, hi in zip(grid, mean, low, high, strict=True))
         drawn.append((label, n, grid, mean, low, high))
 
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(8, 4.5), dpi=100)
+    fig, ax = new_figure((8, 4.5), dpi=100)
     for label, n, grid, mean, low, high in drawn:
         (line,) = ax.plot(grid, mean, "-", lw=2, label=f"{label}: {_n_and_ci(n)}")
         if n > 1:
@@ -344,7 +334,7 @@ def curves(run_dirs: Sequence[Path], y: str, group: str, out_png: Path,
     ax.legend(title=group_field(group), loc="best", fontsize="small")
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    _write_outputs(out_png, _render(plt, fig, out_png), rows, _inputs(runs, y))
+    _write_outputs(out_png, _render(fig, out_png), rows, _inputs(runs, y))
     return rows
 
 
@@ -452,8 +442,7 @@ def evaluation_bars(run_dirs: Sequence[Path], group: str, out_png: Path,
                      sum(e.episodes for e in evals)))
         snapshots.update(e.snapshot_step for e in evals)
 
-    plt = _pyplot()
-    fig, axes = plt.subplots(1, 2, figsize=(max(7.0, 2.2 + 1.3 * len(bars)), 4.8), dpi=100)
+    fig, axes = new_figure((max(7.0, 2.2 + 1.3 * len(bars)), 4.8), dpi=100, ncols=2)
     x = np.arange(len(bars))
     ci_handle = None
     for ax, metric in zip(axes, ("steps_to_goal", "steps_on_goal"), strict=True):
@@ -489,7 +478,7 @@ def evaluation_bars(run_dirs: Sequence[Path], group: str, out_png: Path,
     fig.suptitle(title or f"{_envs(runs)}: evaluation of each run's latest snapshot ({at}), "
                  f"by {group_field(group)}")
     fig.tight_layout(rect=(0, 0.05, 1, 1))
-    _write_outputs(out_png, _render(plt, fig, out_png), rows,
+    _write_outputs(out_png, _render(fig, out_png), rows,
                    [run / "evaluation.csv" for run in runs])
     return rows
 
@@ -518,12 +507,10 @@ def read_hits(hits_csvs: Sequence[Path]) -> dict[str, dict[int, dict[int, int]]]
 
     The same (env, time limit, seed) in two files must have the same count (the diagnostic is
     deterministic; a copy is fine, two different protocols are an error)."""
-    from mintime.hits import CSV_COLUMNS
-
     counts: dict[str, dict[int, dict[int, int]]] = {}
     source: dict[tuple[str, int, int], Path] = {}
     for path in map(Path, hits_csvs):
-        for line, row in enumerate(_read_table(path, CSV_COLUMNS), start=2):
+        for line, row in enumerate(_read_table(path, HITS_CSV_COLUMNS), start=2):
             numbers = [_number(path, line, c, row[c]) for c in ("time_limit", "seed",
                                                                  "target_hits")]
             if any(math.isnan(v) or v != int(v) for v in numbers):
@@ -563,9 +550,8 @@ def hits_histogram(hits_csvs: Sequence[Path], out_png: Path,
             table[env][t] = (sample.size, mean, low, high)
             rows.append(_row(env, t, sample.size, mean, low, high))
 
-    plt = _pyplot()
     width_in = min(12.0, max(7.0, 0.4 * len(limits) * len(envs) + 2.0))
-    fig, ax = plt.subplots(figsize=(width_in, 4.5), dpi=100)
+    fig, ax = new_figure((width_in, 4.5), dpi=100)
     width = 0.8 / len(envs)
     for k, env in enumerate(envs):
         position = {t: i for i, t in enumerate(limits)}
@@ -591,7 +577,7 @@ def hits_histogram(hits_csvs: Sequence[Path], out_png: Path,
     ax.legend(loc="best", fontsize="small")
     ax.grid(alpha=0.3, axis="y")
     fig.tight_layout()
-    _write_outputs(out_png, _render(plt, fig, out_png), rows, list(map(Path, hits_csvs)))
+    _write_outputs(out_png, _render(fig, out_png), rows, list(map(Path, hits_csvs)))
     return rows
 
 
@@ -624,11 +610,8 @@ def _check_out(out: str | Path) -> Path:
     return out
 
 
-def _render(plt: Any, fig: Any, out: Path) -> bytes:
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format=out.suffix.lower().lstrip("."))
-    plt.close(fig)
-    return buffer.getvalue()
+def _render(fig: Any, out: Path) -> bytes:
+    return figure_bytes(fig, out.suffix.lower().lstrip("."))
 
 
 def csv_text(rows: Sequence[dict]) -> str:

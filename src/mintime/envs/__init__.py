@@ -1,14 +1,9 @@
-"""Goal-reaching environments (GoalEnvs) and the catalogue that builds them."""
+"""Goal-reaching environments (GoalEnvs) and the catalogue that builds them.
 
-import os
-import sys
-
-# Headless rendering by default on Linux without a display (EGL; Mesa renders on the CPU).
-# MuJoCo picks its GL backend when it is first imported, and every module here that imports it
-# is imported after this package's __init__; a MUJOCO_GL already set is respected.
-if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
-    os.environ.setdefault("MUJOCO_GL", "egl")
-
+Importing this package changes nothing in the process: MuJoCo's GL backend (MUJOCO_GL, read
+when mujoco is first imported) is the caller's choice; the `mintime` CLI makes it EGL on a
+Linux machine without a display, a script sets it before it imports mintime.
+"""
 
 from mintime.envs.base import GoalEnv
 from mintime.envs.registry import ENVS, EnvSpec, get_spec, make

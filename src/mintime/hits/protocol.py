@@ -58,7 +58,7 @@ from typing import Any
 import numpy as np
 
 from mintime.errors import UserError
-from mintime.hits import fast as fast_path
+from mintime.hits.fast import count_fast, has_fast_path
 from mintime.stats import mean_ci95
 from mintime.values import integer
 
@@ -198,7 +198,7 @@ def count_hits(
     start = time.perf_counter()
     env = mintime.make(env_id, formulation="min-time", time_limit=time_limits[0],
                        reset_penalty=reset_penalty, **env_kwargs).unwrapped  # checks options
-    has_fast = fast_path.has_fast_path(env)
+    has_fast = has_fast_path(env)
     if fast and not has_fast:
         raise UserError(f"{env_id} has no fast path (only the MuJoCo tasks have one)")
     use_fast = has_fast if fast is None else bool(fast)
@@ -206,7 +206,7 @@ def count_hits(
         space = env.action_space
         actions = np.stack([ActionStream(policy, s, space.low, space.high).draw(steps)
                             for s in seed_list])
-        counts = fast_path.count_fast(env, time_limits, seed_list, actions, steps,
+        counts = count_fast(env, time_limits, seed_list, actions, steps,
                                       reset_penalty, threads)
     else:
         counts = _count_generic(env_id, time_limits, seed_list, steps, reset_penalty, policy,
