@@ -71,11 +71,10 @@ def row_norms(d: np.ndarray) -> np.ndarray:
     """The Euclidean norm over the last axis, any leading axes (none: one vector).
 
     Bit for bit `np.linalg.norm` of each vector: the 1-D norm is sqrt(dot(x, x)) on BLAS,
-    which rounds differently from an elementwise sum of squares; a matmul of each row with
-    itself is that same dot. So one state and a batch of states get the same distances.
+    which rounds differently from an elementwise sum of squares; `np.vecdot` of each vector
+    with itself is that same dot. So one state and a batch of states get the same distances.
     """
-    d = np.asarray(d, dtype=np.float64)
-    return np.sqrt(np.matmul(d[..., None, :], d[..., :, None])[..., 0, 0])
+    return np.sqrt(np.vecdot(d, d))
 
 
 def check_action(action: Any, shape: tuple[int, ...]) -> np.ndarray:

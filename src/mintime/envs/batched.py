@@ -8,9 +8,10 @@ draw what that env's resets draw, and its steps follow the same physics, bit for
   env's substeps on its full integration state, then the position and velocity stages, as
   dm_control's step ends with mj_step1) and `rollout` (many env steps with the goal test's
   inputs recorded after each, for the hit diagnostic). Everything task-specific comes from
-  the env's public `batch_physics()` (a `BatchPhysics`): the model, the substeps, the fields
-  its observation and goal test read, the observation and goal test themselves (the env's
-  own, written over arrays), where the goal lives in the model, and each lane's resets.
+  the env's public `batch_physics()` (a `mintime.envs.batch_physics.BatchPhysics`): the
+  model, the substeps, the fields its observation and goal test read, the observation and
+  goal test themselves (the env's own, written over arrays), where the goal lives in the
+  model, and each lane's resets.
 - `Resets`: each lane's reset states and goals, in the order its env draws them.
 - Lane batches with the evaluation's interface: `n`; `reset(lanes, keep_goal) -> obs` of those
   lanes; `step(actions, lanes) -> (obs, goal_reached, goal_distance)` of those lanes.
@@ -25,45 +26,19 @@ N * E lanes, so a leading seed axis is a reshape of the lane axis.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
-from typing import Any, Protocol
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
+
+from mintime.envs.batch_physics import BatchPhysics, Fields  # noqa: F401 (re-exported)
 
 Step = tuple[Any, np.ndarray, np.ndarray]
 #: A batch of observations: an array (lanes, ...), or for pixel tasks a dict of such arrays.
 Observations = Any
-#: MuJoCo data fields by name, arrays with leading axes (simulations, maybe steps).
-Fields = Mapping[str, np.ndarray]
-
 #: MjData fields of the integration state (what a load sets and mj_step advances). Any other
 #: field a goal test reads is derived by MuJoCo's position stage (geom_xpos, xpos, site_xpos).
 _STATE_FIELDS = frozenset({"time", "qpos", "qvel", "act", "ctrl", "qacc_warmstart"})
-
-
-class ResetStream(Protocol):
-    """The resets of one seeded env, in order."""
-
-    def draw(self) -> tuple[np.ndarray, np.ndarray]:
-        """The next reset: (the physics state, `BatchPhysics.state_spec`; the goal it drew)."""
-        ...
-
-
-@dataclass(frozen=True)
-class BatchPhysics:
-    """What the engine needs from a MuJoCo GoalEnv, from its public `batch_physics()`."""
-
-    model: Any  # mujoco.MjModel, set up by a first reset (e.g. the reacher's target size)
-    substeps: int  # mj_step calls per env step
-    state_spec: int  # the mjtState of the reset states (the full integration state)
-    fields: tuple[str, ...]  # the MjData fields `observe` and `goal_test` read
-    goal_fields: tuple[str, ...]  # those `goal_test` reads
-    observe: Callable[[Fields], np.ndarray]  # the env's observation, over arrays
-    goal_test: Callable[[Fields], tuple[np.ndarray, np.ndarray]]  # (reached, distance)
-    goal_model_field: str | None  # the model field the goal lives in (None: no such field)
-    goal_index: tuple[Any, ...]  # where in that field
-    reset_stream: Callable[[int], ResetStream]  # the resets of the env built with a seed
 
 
 def stack(observations: Sequence[Any]) -> Observations:

@@ -9,7 +9,7 @@ a goal-keeping reset, and an exact state capture for checkpoints.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from typing import Any, ClassVar
 
 import gymnasium as gym
@@ -25,17 +25,13 @@ from mintime.envs.base import (
     row_norms,
     unknown_goal_parameter,
 )
-from mintime.envs.batched import BatchPhysics, ResetStream
+from mintime.envs.batch_physics import BatchPhysics, Fields, ResetStream
 from mintime.errors import UserError
 from mintime.values import number
 
 # mj_getState signature covering everything mj_step reads: time, qpos, qvel, act,
 # warm-start accelerations, controls and applied forces. Restoring it continues bit-exactly.
 FULL_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
-
-#: MuJoCo data as the goal tests and observations read it: field name -> array, with any
-#: leading axes (none: one state; (lanes,) or (lanes, steps): a batch of states).
-Fields = Mapping[str, np.ndarray]
 
 
 class DMControlGoalEnv(GoalEnv):
@@ -294,7 +290,7 @@ class ReacherEnv(DMControlGoalEnv):
         radii = self._geom_size[self._target, 0] + self._geom_size[self._finger, 0]
         distance = row_norms(self.finger_to_target(fields))
         reached = distance <= radii
-        if self.velocity_tolerance is not None:
+        if self.velocity_tolerance is not None and reached.any():
             reached &= np.all(np.abs(fields["qvel"]) <= self.velocity_tolerance, axis=-1)
         return reached, distance
 

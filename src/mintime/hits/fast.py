@@ -17,7 +17,8 @@ from typing import Any
 import numpy as np
 
 from mintime.accounting import MinimumTimeAccount
-from mintime.envs.batched import BatchPhysics, MuJoCoSims, Resets
+from mintime.envs.batch_physics import BatchPhysics
+from mintime.envs.batched import MuJoCoSims, Resets
 
 #: At most this many env steps per batched rollout call. A lane whose sub-episode ends inside
 #: a chunk wastes the rest of it; shorter chunks cost more calls.
