@@ -13,6 +13,7 @@ from gymnasium.utils.env_checker import check_env
 import mintime
 from mintime.envs.dm_control_tasks import BallInCupEnv, ReacherEnv
 from mintime.envs.registry import ROBOT_ENV_IDS
+from mintime.errors import UserError
 
 # The pixel tasks (Dict observations, rendering) have their own tests in tests/test_visual.py.
 PIXEL_ENV_IDS = ("visual-reacher-easy", "visual-reacher-hard", "visual-ball-in-cup",
@@ -284,12 +285,16 @@ def test_observation_and_action_shapes():
          "takes no option 'time_limit'"),
         (lambda: mintime.make("ball-in-cup", velocity_tolerance=1.0),
          "takes no option 'velocity_tolerance'"),
-        (lambda: mintime.make("reacher-easy").step(np.zeros(3)), "shape"),
     ],
 )
-def test_bad_input_raises_one_clear_value_error(call, message):
-    with pytest.raises(ValueError, match=message):
+def test_bad_input_raises_one_clear_user_error(call, message):
+    with pytest.raises(UserError, match=message):
         call()
+
+
+def test_a_wrong_action_shape_is_a_programming_error():
+    with pytest.raises(ValueError, match="shape"):
+        mintime.make("reacher-easy").step(np.zeros(3))
 
 
 @pytest.mark.parametrize("formulation", FORMULATIONS)

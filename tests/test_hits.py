@@ -181,9 +181,9 @@ def test_bad_arguments_raise_user_error(bad):
 
 @pytest.mark.parametrize("bad", [{"env_id": "reacher-medium"}, {"env_kwargs": {"target_size": 2}}])
 def test_bad_env_arguments_raise(bad):
-    # The registry's errors (mintime.envs.registry: a UserError once it raises one).
+    # The registry's errors are the user's.
     args = {"env_id": "reacher-easy", "time_limits": (5,), "seeds": 1, "steps": 10, **bad}
-    with pytest.raises((UserError, ValueError)):
+    with pytest.raises(UserError):
         hits.count_hits(**args)
 
 

@@ -139,7 +139,7 @@ def group_field(name: str) -> str:
     from mintime.config import TrainConfig
 
     field = name.replace("-", "_")
-    known = [f.name for f in dataclasses.fields(TrainConfig)]
+    known = list(TrainConfig.keys())
     if field not in known:
         raise UserError(f"unknown --group {name!r}: not a config field (e.g. formulation, "
                         f"time_limit, env, reset_penalty, seed)")
