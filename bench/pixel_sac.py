@@ -47,8 +47,11 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from mintime.agents.pixel_sac import PixelSAC, PixelSACConfig, conv_output_hw
-from mintime.agents.replay import PixelReplayBuffer
+from mintime.agents.configs import PixelSACConfig
+from mintime.agents.encoder import conv_output_hw
+from mintime.agents.pixel_sac import PixelSAC
+from mintime.replay import PixelReplayBuffer
+from mintime.runtime import configure_torch
 
 PAD, CHANNELS, STRIDES, HIDDEN = 4, 32, (2, 2, 2, 1), (512, 512)
 FILL = 2_000  # transitions in the replay buffer
@@ -364,9 +367,7 @@ def main() -> None:
                    help="also time PixelSAC with the plain (unfused) conv + ReLU")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args()
-    torch.set_flush_denormal(True)  # first thing, so intra-op threads inherit it
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    configure_torch(args.threads or None)  # first thing, so intra-op threads inherit it
     args.image = tuple(int(x) for x in args.image.lower().split("x"))
     if len(args.image) != 2:
         p.error("--image must be HxW")

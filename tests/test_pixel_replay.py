@@ -1,4 +1,4 @@
-"""Behaviour of the frame-deduplicating pixel replay buffer (src/mintime/agents/replay.py)."""
+"""Behaviour of the frame-deduplicating pixel replay buffer (src/mintime/replay/pixels.py)."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ import pytest
 import torch
 from gymnasium import spaces
 
-from mintime.agents.replay import PixelBatch, PixelReplayBuffer
-from mintime.replay import ReplayBuffer
+from mintime.errors import UserError
+from mintime.replay import Batch, PixelReplayBuffer, Replay, ReplayBuffer
 
 H, W, K = 6, 5, 3  # tiny frames, stacks of 3 RGB frames
 
@@ -81,7 +81,7 @@ def run(buf: PixelReplayBuffer, env: StackingEnv, steps: int, start: int = 0, ob
     return inserted, obs
 
 
-def check_batch(batch: PixelBatch, inserted: dict) -> np.ndarray:
+def check_batch(batch: Batch, inserted: dict) -> np.ndarray:
     """Every sampled transition equals what was inserted under its id; returns the ids."""
     ids = batch.reward.numpy().astype(int)
     for row, i in enumerate(ids):
@@ -100,8 +100,8 @@ def test_sample_shapes_and_dtypes() -> None:
     buf = PixelReplayBuffer(50, obs_space(), ACT_SPACE)
     run(buf, StackingEnv(episode=7), 20)
     b = buf.sample(16)
-    assert isinstance(b, PixelBatch)
-    obs, action, reward, next_obs, terminated = b  # unpacks like replay.Batch
+    assert isinstance(b, Batch) and isinstance(buf, Replay)
+    obs, action, reward, next_obs, terminated = b  # unpacks like the flat buffer's Batch
     for o in (obs, next_obs):
         assert set(o) == {"pixels", "proprio"}
         assert o["pixels"].shape == (16, 3 * K, H, W) and o["pixels"].dtype == torch.uint8
@@ -281,7 +281,7 @@ def test_state_dict_round_trip_resumes_exactly() -> None:
     torch.save(straight.state_dict(copy=False), blob)
     env_state = (env.frame_id, env.t, [f.copy() for f in env.stack])
 
-    def continue_run(buf: PixelReplayBuffer, obs) -> list[PixelBatch]:
+    def continue_run(buf: PixelReplayBuffer, obs) -> list[Batch]:
         env.frame_id, env.t, env.stack = env_state[0], env_state[1], list(env_state[2])
         out = []
         for lap in range(4):  # through several wrap-arounds
@@ -310,7 +310,15 @@ def test_load_state_dict_rejects_another_layout() -> None:
     buf = PixelReplayBuffer(12, obs_space(), ACT_SPACE)
     run(buf, StackingEnv(episode=4), 5)
     state = buf.state_dict()
-    with pytest.raises(ValueError, match="layout"):
+    assert set(state) == {  # the layout of existing checkpoints, unchanged
+        "capacity", "frame_capacity", "pixel_shape", "frame_channels", "vector_shapes", "act_dim",
+        "frames", "obs_frames", "next_frames", "oldest", "vectors", "next_vectors", "action",
+        "reward", "terminated", "head", "size", "rows", "frames_written", "last_next",
+        "rng_state"}
+    with pytest.raises(UserError, match="layout"):
         PixelReplayBuffer(13, obs_space(), ACT_SPACE).load_state_dict(state)
-    with pytest.raises(ValueError, match="layout"):
+    with pytest.raises(UserError, match="layout"):
         PixelReplayBuffer(12, obs_space(proprio=3), ACT_SPACE).load_state_dict(state)
+    with pytest.raises(UserError, match="corrupt"):
+        PixelReplayBuffer(12, obs_space(), ACT_SPACE).load_state_dict(
+            {**state, "frames": state["frames"][:-1]})

@@ -1,31 +1,36 @@
-"""Behaviour of the pixel SAC agent (src/mintime/agents/pixel_sac.py)."""
+"""Behaviour of the pixel SAC agent (src/mintime/agents/pixel_sac.py) and its encoder
+(src/mintime/agents/encoder.py)."""
 
 from __future__ import annotations
 
 import copy
 import io
 import math
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 import torch
 from gymnasium import spaces
 
-from mintime.agents.pixel_sac import (
-    FUSED_CONV_RELU,
+from mintime.agents.configs import PixelSACConfig
+from mintime.agents.encoder import (
     PixelEncoder,
+    fused_conv_relu_available,
+    keypoint_grid,
+    spatial_softmax,
+)
+from mintime.agents.pixel_sac import (
     PixelSAC,
-    PixelSACConfig,
     centre_offsets,
     crop,
     crop_by_copies,
     crop_by_gather,
-    keypoint_grid,
     random_offsets,
-    spatial_softmax,
 )
-from mintime.agents.replay import PixelBatch
 from mintime.agents.sac import SAC, SACConfig, squashed_sample
+from mintime.errors import UserError
 from mintime.replay import Batch
 
 SHAPE, PROPRIO, ACT = (9, 24, 24), 3, 2
@@ -53,14 +58,14 @@ def make_obs(n: int, seed: int, shape=SHAPE, proprio: int = PROPRIO) -> dict[str
     }
 
 
-def make_batch(n: int = 16, seed: int = 0, terminated: float | None = None, **kw) -> PixelBatch:
+def make_batch(n: int = 16, seed: int = 0, terminated: float | None = None, **kw) -> Batch:
     g = torch.Generator().manual_seed(seed + 1000)
     term = (
         (torch.rand(n, generator=g) < 0.3).float()
         if terminated is None
         else torch.full((n,), float(terminated))
     )
-    return PixelBatch(
+    return Batch(
         obs=make_obs(n, seed, **kw),
         action=torch.rand(n, ACT, generator=g) * 2 - 1,
         reward=torch.randn(n, generator=g),
@@ -130,9 +135,9 @@ def test_from_spaces_and_too_small_images() -> None:
     agent = PixelSAC.from_spaces(space, spaces.Box(-1, 1, (3,), np.float32), TINY)
     assert (agent.pixel_shape, agent.proprio_dim, agent.act_dim) == ((9, 40, 48), 5, 3)
     assert agent.crop_hw == (32, 40)
-    with pytest.raises(ValueError, match="too small"):
+    with pytest.raises(UserError, match="too small"):
         PixelSAC((9, 30, 30), 0, 2, PixelSACConfig())  # 22 -> 10 -> 4 -> 1 -> -1
-    with pytest.raises(ValueError, match="crop_pad"):
+    with pytest.raises(UserError, match="crop_pad"):
         PixelSAC((9, 8, 8), 0, 2, PixelSACConfig(crop_pad=4))
 
 
@@ -151,7 +156,7 @@ def test_from_spaces_and_too_small_images() -> None:
     ],
 )
 def test_config_validation(kwargs, match) -> None:
-    with pytest.raises(ValueError, match=match):
+    with pytest.raises(UserError, match=match):
         PixelSACConfig(**kwargs)
 
 
@@ -431,7 +436,8 @@ def test_channels_last_and_nchw_agents_compute_the_same() -> None:
         torch.testing.assert_close(ma[key], mb[key], rtol=1e-5, atol=1e-6)
 
 
-@pytest.mark.skipif(not FUSED_CONV_RELU, reason="this torch has no oneDNN fused convolution")
+@pytest.mark.skipif(not fused_conv_relu_available(),
+                    reason="this torch has no oneDNN fused convolution")
 @pytest.mark.parametrize("channels_last", [True, False])
 def test_fused_conv_relu_equals_the_plain_ops(channels_last) -> None:
     encoder = PixelEncoder(9, (40, 40), 8, (2, 2, 2, 1), 3, 0, torch.Generator().manual_seed(0))
@@ -492,7 +498,7 @@ def test_save_load_resume_is_exact() -> None:
         pairs = zip(opt_s.param_groups[0]["params"], opt_r.param_groups[0]["params"], strict=True)
         for ps, pr in pairs:
             assert torch.equal(opt_s.state[ps]["exp_avg_sq"], opt_r.state[pr]["exp_avg_sq"])
-    with pytest.raises(ValueError, match="pixel_shape"):
+    with pytest.raises(UserError, match="pixel_shape"):
         PixelSAC((9, 28, 28), PROPRIO, ACT, TINY).load_state_dict(straight.state_dict())
 
 
@@ -507,3 +513,22 @@ def test_policy_snapshot_round_trip_acts_identically() -> None:
     np.testing.assert_array_equal(clone.act(obs, deterministic=True),
                                   agent.act(obs, deterministic=True))
     assert "critic_opt" not in agent.policy_state_dict()
+
+
+def test_no_work_at_import_and_no_process_state_changed_by_the_agent() -> None:
+    """Importing the agent runs no convolution (the fused-kernel check waits for the first
+    CPU forward), and building or using one leaves torch's thread count and flags alone."""
+    code = """
+import torch
+threads = torch.get_num_threads()
+import mintime.agents.pixel_sac as pixel_sac
+from mintime.agents import encoder
+assert encoder.fused_conv_relu_available.cache_info().currsize == 0, "ran at import"
+config = pixel_sac.PixelSACConfig(hidden=(8,), conv_channels=4, conv_padding=1)
+agent = pixel_sac.PixelSAC((3, 16, 16), 0, 1, config)
+assert encoder.fused_conv_relu_available.cache_info().currsize == 0, "ran at construction"
+agent.act({"pixels": torch.zeros(3, 16, 16, dtype=torch.uint8)})
+assert encoder.fused_conv_relu_available.cache_info().currsize == 1, "not run on first use"
+assert torch.get_num_threads() == threads
+"""
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)

@@ -1,4 +1,4 @@
-"""Behaviour of the replay buffer (src/mintime/replay.py)."""
+"""Behaviour of the flat replay buffer (src/mintime/replay/flat.py)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from mintime.replay import Batch, ReplayBuffer
+from mintime.errors import UserError
+from mintime.replay import Batch, Replay, ReplayBuffer
 
 
 def fill(buf: ReplayBuffer, start: int, stop: int) -> None:
@@ -83,19 +84,6 @@ def test_sampling_is_seeded_by_the_buffer() -> None:
     assert not np.array_equal(sa, ids(c.sample(64)))
 
 
-def test_uint8_observations() -> None:
-    buf = ReplayBuffer((3, 4, 4), 2, capacity=8, obs_dtype=np.uint8)
-    img = np.full((3, 4, 4), 255, dtype=np.uint8)
-    img[0, 0, 0] = 7
-    for _ in range(3):
-        buf.add(img, np.zeros(2), 0.0, img // 2, False)
-    assert buf._obs.dtype == np.uint8 and buf._obs.nbytes == 8 * 3 * 4 * 4  # stored compact
-    b = buf.sample(4)
-    assert b.obs.dtype == torch.float32 and b.obs.shape == (4, 3, 4, 4)
-    assert b.obs.max().item() == 255.0 and b.obs[0, 0, 0, 0].item() == 7.0  # no scaling
-    assert b.next_obs.max().item() == 127.0
-
-
 def test_state_dict_round_trip_reproduces_future_samples() -> None:
     src = ReplayBuffer((4,), 2, capacity=20, seed=5)
     fill(src, 0, 27)  # wrapped: pos != 0
@@ -132,12 +120,31 @@ def test_state_dict_of_a_partly_filled_buffer() -> None:
     assert len(dst) == 7 and set(ids(dst.sample(200))) == set(range(7))
 
 
+def test_state_dict_keeps_the_checkpoint_layout() -> None:
+    """Checkpoints written before the replay package load unchanged: the same keys."""
+    buf = ReplayBuffer((2,), 1, capacity=10)
+    assert isinstance(buf, Replay)
+    fill(buf, 0, 3)
+    state = buf.state_dict()
+    assert set(state) == {"obs", "action", "reward", "next_obs", "terminated", "pos", "size",
+                          "capacity", "obs_shape", "act_dim", "obs_dtype", "rng_state"}
+    assert state["obs_dtype"] == "<f4"
+    dst = ReplayBuffer((2,), 1, capacity=10, seed=4)
+    dst.load_state_dict({k: v.numpy() if isinstance(v, torch.Tensor) else v
+                         for k, v in state.items()})  # NumPy arrays are accepted too
+    assert torch.equal(dst.sample(20).obs, buf.sample(20).obs)
+
+
 def test_load_rejects_a_mismatched_buffer() -> None:
     state = ReplayBuffer((2,), 1, capacity=10).state_dict()
-    with pytest.raises(ValueError, match="does not match"):
+    with pytest.raises(UserError, match="does not match"):
         ReplayBuffer((2,), 1, capacity=11).load_state_dict(state)
-    with pytest.raises(ValueError, match="does not match"):
-        ReplayBuffer((2,), 1, capacity=10, obs_dtype=np.uint8).load_state_dict(state)
+    with pytest.raises(UserError, match="does not match"):
+        ReplayBuffer((3,), 1, capacity=10).load_state_dict(state)
+    with pytest.raises(UserError, match="does not match"):  # a buffer that stored uint8
+        ReplayBuffer((2,), 1, capacity=10).load_state_dict({**state, "obs_dtype": "|u1"})
+    with pytest.raises(UserError, match="corrupt"):
+        ReplayBuffer((2,), 1, capacity=10).load_state_dict({**state, "size": 11})
 
 
 def test_errors() -> None:
@@ -146,5 +153,5 @@ def test_errors() -> None:
         buf.sample(1)
     with pytest.raises(ValueError):
         buf.add(np.zeros(3), np.zeros(1), 0.0, np.zeros(2), False)  # wrong obs shape
-    with pytest.raises(ValueError, match="capacity"):
+    with pytest.raises(UserError, match="capacity"):  # the user's buffer_size
         ReplayBuffer((2,), 1, capacity=0)

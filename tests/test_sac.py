@@ -12,6 +12,7 @@ import torch
 from torch.distributions import Normal, TanhTransform
 
 from mintime.agents.sac import SAC, SACConfig, mlp_forward, squashed_sample, twin_q_forward
+from mintime.errors import UserError
 from mintime.replay import Batch
 
 OBS, ACT = 6, 2
@@ -366,7 +367,7 @@ def test_loads_the_earlier_development_layout() -> None:
 
 def test_load_state_dict_rejects_other_dims() -> None:
     state = SAC(OBS, ACT, SMALL).state_dict()
-    with pytest.raises(ValueError, match="obs_dim"):
+    with pytest.raises(UserError, match="obs_dim"):
         SAC(OBS + 1, ACT, SMALL).load_state_dict(state)
 
 
@@ -438,7 +439,7 @@ def test_config_defaults_are_the_papers() -> None:
     ],
 )
 def test_config_validation(kwargs, match) -> None:
-    with pytest.raises(ValueError, match=match):
+    with pytest.raises(UserError, match=match):
         SACConfig(**kwargs)
 
 

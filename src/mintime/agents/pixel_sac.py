@@ -1,10 +1,13 @@
 """Soft Actor-Critic from pixels and proprioception (Appendix A.2 of the paper).
 
-Read top to bottom: config -> image crops -> encoder (convolutions + spatial softmax) -> the
-agent, whose :meth:`PixelSAC.update` is one gradient step in the order critic (with the encoder),
-actor, temperature, target networks.
+Read top to bottom: image crops -> the agent, whose :meth:`PixelSAC.update` is one gradient
+step in the order critic (with the encoder), actor, temperature, target networks.
 
-What the paper fixes (Appendix A.1/A.2) and this file implements:
+The encoder (convolutions + spatial softmax, and its fused conv + ReLU kernel) is
+:mod:`mintime.agents.encoder`; the hyper-parameters are :class:`PixelSACConfig`
+(:mod:`mintime.agents.configs`).
+
+What the paper fixes (Appendix A.1/A.2) and the agent implements:
 
 * encoder: 4 convolutions, 32 channels, 3x3 kernels, strides 2, 2, 2, 1, ReLU after each, then a
   spatial softmax that turns each of the 32 feature maps into one expected image position
@@ -38,15 +41,17 @@ Speed (``bench/pixel_sac.py``; the convolutions are ~all of the time):
 * three encoder passes per update instead of a straightforward implementation's four: online
   with gradient on ``s`` (critic loss, and its detached output is the actor's input), online
   without gradient on ``s'`` (next action), target on ``s'`` (target Q);
-* on CPU, convolution and ReLU as one oneDNN kernel (:class:`_ConvReLU`; ~4% per update);
+* on CPU, convolution and ReLU as one oneDNN kernel (:mod:`mintime.agents.encoder`; ~4% per
+  update);
 * ``config.compile=True`` wraps the encoder passes in ``torch.compile`` (off by default: it
   measured no faster on CPU).
 
 Observations are dicts: ``pixels`` uint8 ``(C, H, W)`` (stacked RGB frames, oldest first) or a
 batch ``(B, C, H, W)``, ``proprio`` float ``(P,)`` / ``(B, P)``, and with
 ``previous_action=True`` ``prev_action`` ``(A,)`` / ``(B, A)``. Batches are
-:class:`mintime.agents.replay.PixelBatch` (or any 5-tuple ``obs, action, reward, next_obs,
-terminated`` with dict observations of tensors on the agent's device).
+:class:`mintime.replay.Batch` with dict observations, as :class:`mintime.replay.PixelReplayBuffer`
+samples them (or any 5-tuple ``obs, action, reward, next_obs, terminated`` with dict
+observations of tensors on the agent's device).
 """
 
 from __future__ import annotations
@@ -60,18 +65,22 @@ from typing import Any
 import numpy as np
 import torch
 from torch import nn
-from torch.nn import functional as F
 
 from mintime.agents.configs import PixelSACConfig
+from mintime.agents.encoder import PixelEncoder, conv_output_hw
 from mintime.agents.sac import (
     Actor,
     TwinQ,
-    _adam,
-    _init_uniform_,
-    _seeds,
+    derive_seeds,
+    make_adam,
     squashed_sample,
     twin_q_forward,
 )
+from mintime.errors import UserError
+
+#: ``conv_output_hw`` is the encoder's; it stays importable from here (bench/, users' scripts).
+__all__ = ["PixelSAC", "PixelSACConfig", "centre_offsets", "conv_output_hw", "crop",
+           "crop_by_copies", "crop_by_gather", "random_offsets"]
 
 PIXELS_KEY = "pixels"
 PROPRIO_KEY = "proprio"
@@ -150,157 +159,6 @@ def crop_by_gather(pixels, top, left, crop_hw, channels_last=True) -> torch.Tens
     return out if channels_last else out.contiguous()
 
 
-# ------------------------------------------------------------------------------------- encoder
-def conv_output_hw(
-    image_hw: tuple[int, int], strides: Sequence[int], kernel: int, padding: int
-) -> tuple[int, int]:
-    """Spatial size after the convolution stack (may be < 1 for too small an image)."""
-    h, w = image_hw
-    for s in strides:
-        h = (h + 2 * padding - kernel) // s + 1
-        w = (w + 2 * padding - kernel) // s + 1
-    return h, w
-
-
-def keypoint_grid(h: int, w: int) -> torch.Tensor:
-    """``(h * w, 2)`` image coordinates ``(x, y)`` of the pixel centres, row-major.
-
-    ``x`` runs from -1 (left column) to 1 (right column), ``y`` from -1 (top row) to 1 (bottom
-    row); a single row or column sits at 0.
-    """
-
-    def axis(n: int) -> torch.Tensor:
-        return torch.zeros(1) if n == 1 else torch.linspace(-1.0, 1.0, n)
-
-    ys, xs = torch.meshgrid(axis(h), axis(w), indexing="ij")
-    return torch.stack((xs.reshape(-1), ys.reshape(-1)), dim=-1)
-
-
-def spatial_softmax(features: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
-    """Feature maps ``(B, C, h, w)`` -> expected keypoint coordinates ``(B, 2C)``.
-
-    For each channel, a softmax over its ``h * w`` positions gives a distribution over the image;
-    its mean position ``(x, y)`` (in :func:`keypoint_grid` coordinates) is that channel's keypoint.
-    The output is ``[x_0, y_0, x_1, y_1, ...]``.
-    """
-    b, c, h, w = features.shape
-    # (B, h*w, C): a view for channels-last maps (a copy for NCHW ones).
-    flat = features.permute(0, 2, 3, 1).reshape(b, h * w, c)
-    attention = flat.softmax(dim=1)
-    keypoints = torch.bmm(attention.transpose(1, 2), grid.expand(b, *grid.shape))  # (B, C, 2)
-    return keypoints.reshape(b, 2 * c)
-
-
-def _conv_relu_fused(x, weight, bias, stride: int, padding: int) -> torch.Tensor:
-    """oneDNN's convolution with the ReLU fused in (CPU; the kernel inductor uses)."""
-    return torch.ops.mkldnn._convolution_pointwise(
-        x, weight, bias, [padding, padding], [stride, stride], [1, 1], 1, "relu", [], ""
-    )
-
-
-def _fused_conv_relu_works() -> bool:
-    """Whether this torch build has the fused kernel and it computes conv + ReLU (it is an
-    internal op: checked once, on a tiny input, instead of trusted)."""
-    if not torch.backends.mkldnn.is_available():
-        return False
-    try:
-        gen = torch.Generator().manual_seed(0)
-        x = torch.rand(2, 3, 7, 7, generator=gen).contiguous(memory_format=torch.channels_last)
-        w = torch.randn(4, 3, 3, 3, generator=gen).contiguous(memory_format=torch.channels_last)
-        b = torch.randn(4, generator=gen)
-        with torch.no_grad():
-            return torch.allclose(_conv_relu_fused(x, w, b, 2, 1), F.conv2d(x, w, b, 2, 1).relu())
-    except (AttributeError, RuntimeError, TypeError):
-        return False
-
-
-#: The fused conv + ReLU is used on CPU when this is True (measured ~4% faster updates).
-FUSED_CONV_RELU = _fused_conv_relu_works()
-
-
-class _ConvReLU(torch.autograd.Function):
-    """``relu(conv2d(x, weight, bias))`` in one fused oneDNN kernel, with the pair's backward:
-    the ReLU mask, then ``convolution_backward`` computing only the gradients autograd needs
-    (the first layer needs none for its input). Saves a pass over every conv output."""
-
-    @staticmethod
-    def forward(ctx, x, weight, bias, stride: int, padding: int):
-        y = _conv_relu_fused(x, weight, bias, stride, padding)
-        ctx.save_for_backward(x, weight, y)
-        ctx.stride, ctx.padding = stride, padding
-        return y
-
-    @staticmethod
-    def backward(ctx, grad_y):
-        x, weight, y = ctx.saved_tensors
-        grad_z = torch.ops.aten.threshold_backward(grad_y, y, 0)
-        s, p = ctx.stride, ctx.padding
-        grad_x, grad_w, grad_b = torch.ops.aten.convolution_backward(
-            grad_z, x, weight, [weight.shape[0]], [s, s], [p, p], [1, 1], False, [0, 0], 1,
-            list(ctx.needs_input_grad[:3]),
-        )
-        return grad_x, grad_w, grad_b, None, None
-
-
-class PixelEncoder(nn.Module):
-    """Convolutions + ReLU + spatial softmax: images ``(B, C, h, w)`` -> keypoints ``(B, 2K)``.
-
-    The input holds raw pixel values (float 0..255); the first layer applies the 1/255 scale to
-    its weights instead of to the batch (the same function, one pass over the images fewer).
-    Each convolution is initialised like ``nn.Conv2d``, from ``gen``.
-    """
-
-    def __init__(
-        self,
-        in_channels: int,
-        image_hw: tuple[int, int],
-        channels: int,
-        strides: Sequence[int],
-        kernel: int,
-        padding: int,
-        gen: torch.Generator,
-    ) -> None:
-        super().__init__()
-        out_hw = conv_output_hw(image_hw, strides, kernel, padding)
-        if min(out_hw) < 1:
-            raise ValueError(
-                f"image {image_hw[0]}x{image_hw[1]} (after cropping) is too small for the "
-                f"encoder: its feature maps would be {out_hw[0]}x{out_hw[1]}"
-            )
-        self.convs = nn.ModuleList()
-        c_in = in_channels
-        for stride in strides:
-            # skip_init: nn.Conv2d's own init would draw from the global RNG.
-            conv = nn.utils.skip_init(
-                nn.Conv2d, c_in, channels, kernel, stride=stride, padding=padding
-            )
-            fan_in = c_in * kernel * kernel
-            _init_uniform_(conv.weight, fan_in, gen)
-            _init_uniform_(conv.bias, fan_in, gen)
-            self.convs.append(conv)
-            c_in = channels
-        self.out_hw = out_hw
-        self.feature_dim = 2 * channels
-        self.fused = FUSED_CONV_RELU  # fused conv + ReLU on CPU (set False for the plain ops)
-        self.register_buffer("grid", keypoint_grid(*out_hw), persistent=False)
-
-    def forward(self, images: torch.Tensor) -> torch.Tensor:
-        fused = self.fused and images.device.type == "cpu"
-        grad = torch.is_grad_enabled() and any(p.requires_grad for p in self.parameters())
-        h = images
-        for i, conv in enumerate(self.convs):
-            weight = conv.weight * (1.0 / 255.0) if i == 0 else conv.weight
-            stride, padding = conv.stride[0], conv.padding[0]
-            if fused and grad:
-                h = _ConvReLU.apply(h, weight, conv.bias, stride, padding)
-            elif fused:
-                h = _conv_relu_fused(h, weight, conv.bias, stride, padding)
-            else:
-                # In-place ReLU is safe under autograd: a convolution's backward needs its
-                # input, not its output.
-                h = F.conv2d(h, weight, conv.bias, conv.stride, conv.padding).relu_()
-        return spatial_softmax(h, self.grid)
-
 
 # ------------------------------------------------------------------------------------- agent
 def _as_tensor(x: Any, device: torch.device) -> torch.Tensor:
@@ -360,8 +218,8 @@ class PixelSAC:
         self.image_hw = pixel_shape[1], pixel_shape[2]
         self.crop_hw = pixel_shape[1] - 2 * pad, pixel_shape[2] - 2 * pad
         if min(self.crop_hw) < 1:
-            raise ValueError(f"crop_pad={pad} leaves nothing of a {self.image_hw} image")
-        init_seed, update_seed, act_seed = _seeds(self.seed, 3)
+            raise UserError(f"crop_pad={pad} leaves nothing of a {self.image_hw} image")
+        init_seed, update_seed, act_seed = derive_seeds(self.seed, 3)
 
         init_gen = torch.Generator().manual_seed(init_seed)
         self.encoder = PixelEncoder(
@@ -393,11 +251,11 @@ class PixelSAC:
         self._act_gen = torch.Generator(self.device).manual_seed(act_seed)
 
         # The encoder learns with the critics, from the critic loss only.
-        self.critic_opt = _adam(
+        self.critic_opt = make_adam(
             [*self.encoder.parameters(), *self.critic.parameters()], config.critic_lr, config.betas
         )
-        self.actor_opt = _adam(self.actor.parameters(), config.actor_lr, config.betas)
-        self.alpha_opt = _adam([self.log_alpha], config.alpha_lr, config.betas)
+        self.actor_opt = make_adam(self.actor.parameters(), config.actor_lr, config.betas)
+        self.alpha_opt = make_adam([self.log_alpha], config.alpha_lr, config.betas)
         self.log_alpha.grad = torch.zeros_like(self.log_alpha)
 
         self._critic_layers = self.critic.layers()
@@ -587,7 +445,7 @@ class PixelSAC:
         saved = (tuple(state["pixel_shape"]), int(state["proprio_dim"]), int(state["act_dim"]))
         mine = (self.pixel_shape, self.proprio_dim, self.act_dim)
         if saved != mine:
-            raise ValueError(
+            raise UserError(
                 f"agent state is for (pixel_shape, proprio_dim, act_dim)={saved}, not {mine}"
             )
 

@@ -51,6 +51,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from mintime.agents.configs import SACConfig
+from mintime.errors import UserError
 
 if TYPE_CHECKING:
     from mintime.replay import Batch
@@ -67,7 +68,7 @@ Layers = Sequence[tuple[torch.Tensor, torch.Tensor]]
 
 
 # ------------------------------------------------------------------------------------- networks
-def _init_uniform_(t: torch.Tensor, fan_in: int, gen: torch.Generator) -> None:
+def init_uniform_(t: torch.Tensor, fan_in: int, gen: torch.Generator) -> None:
     """PyTorch's nn.Linear default init, U(-1/sqrt(fan_in), 1/sqrt(fan_in)), from ``gen``."""
     bound = 1.0 / math.sqrt(fan_in)
     with torch.no_grad():
@@ -89,8 +90,8 @@ class StackedMLP(nn.Module):
         self.biases = nn.ParameterList()
         for n_in, n_out in itertools.pairwise(sizes):
             w, b = torch.empty(n, n_in, n_out), torch.empty(n, 1, n_out)
-            _init_uniform_(w, n_in, gen)
-            _init_uniform_(b, n_in, gen)
+            init_uniform_(w, n_in, gen)
+            init_uniform_(b, n_in, gen)
             self.weights.append(nn.Parameter(w))
             self.biases.append(nn.Parameter(b))
 
@@ -251,12 +252,12 @@ class _Workspace:
 
 
 # ------------------------------------------------------------------------------------- agent
-def _seeds(seed: int, n: int) -> list[int]:
+def derive_seeds(seed: int, n: int) -> list[int]:
     """``n`` independent 63-bit seeds derived from one user seed."""
     return [int(s) >> 1 for s in np.random.SeedSequence(seed).generate_state(n, dtype=np.uint64)]
 
 
-def _adam(params, lr: float, betas: tuple[float, float]) -> torch.optim.Adam:
+def make_adam(params, lr: float, betas: tuple[float, float]) -> torch.optim.Adam:
     """Adam as one fused kernel per step where this torch supports it (CPU: torch >= 2.4)."""
     params = list(params)
     try:
@@ -328,7 +329,7 @@ class SAC:
         self.obs_dim, self.act_dim = int(obs_dim), int(act_dim)
         self.device = torch.device(device)
         self.seed = int(seed)
-        init_seed, update_seed, act_seed = _seeds(self.seed, 3)
+        init_seed, update_seed, act_seed = derive_seeds(self.seed, 3)
 
         # Networks are initialised on CPU from a private generator: no global RNG involved.
         init_gen = torch.Generator().manual_seed(init_seed)
@@ -344,9 +345,9 @@ class SAC:
         self._update_gen = torch.Generator(self.device).manual_seed(update_seed)
         self._act_gen = torch.Generator(self.device).manual_seed(act_seed)
 
-        self.actor_opt = _adam(self.actor.parameters(), config.actor_lr, config.betas)
-        self.critic_opt = _adam(self.critic.parameters(), config.critic_lr, config.betas)
-        self.alpha_opt = _adam([self.log_alpha], config.alpha_lr, config.betas)
+        self.actor_opt = make_adam(self.actor.parameters(), config.actor_lr, config.betas)
+        self.critic_opt = make_adam(self.critic.parameters(), config.critic_lr, config.betas)
+        self.alpha_opt = make_adam([self.log_alpha], config.alpha_lr, config.betas)
 
         # Fixed gradient buffers: update() writes them and the optimizers read them.
         params = [*self.actor.parameters(), *self.critic.parameters(), self.log_alpha]
@@ -595,7 +596,7 @@ class SAC:
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore :meth:`state_dict` in place (parameters are copied into, never replaced)."""
         if (state["obs_dim"], state["act_dim"]) != (self.obs_dim, self.act_dim):
-            raise ValueError(
+            raise UserError(
                 f"agent state is for obs_dim={state['obs_dim']}, act_dim={state['act_dim']}, "
                 f"not {self.obs_dim}, {self.act_dim}"
             )

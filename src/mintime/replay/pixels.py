@@ -1,9 +1,11 @@
-"""Replay for pixel observations: every frame stored once, frame stacks rebuilt by index.
+"""The frame replay buffer for pixel observations: every frame stored once, frame stacks
+rebuilt by index.
 
 A pixel observation is a stack of the last ``k`` frames (``pixels``: uint8 ``(k * 3, H, W)``,
 oldest first) plus small vectors (``proprio``, ...). Consecutive observations share ``k - 1``
 frames, and a transition's ``next_obs`` is the next transition's ``obs``, so storing both stacks
-per transition (as :class:`mintime.replay.ReplayBuffer` would) keeps every frame ``2k`` times.
+per transition (as the flat :class:`mintime.replay.ReplayBuffer` would) keeps every frame ``2k``
+times.
 :class:`PixelReplayBuffer` keeps each frame once, in a ring of single frames, and each
 transition keeps ``2k`` frame numbers; :meth:`PixelReplayBuffer.sample` gathers the stacks.
 
@@ -25,29 +27,23 @@ never be sampled.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 import torch
 
+from mintime.errors import UserError
+from mintime.replay.protocol import (
+    Batch,
+    check_capacity,
+    check_layout,
+    draw_offsets,
+    restore_rows,
+    saved_rows,
+    to_device,
+)
+
 PIXELS_KEY = "pixels"
-
-
-class PixelBatch(NamedTuple):
-    """A minibatch of pixel transitions as torch tensors on the buffer's device.
-
-    ``obs`` / ``next_obs`` are dicts: ``pixels`` uint8 ``(B, k * 3, H, W)`` (contiguous, values
-    as stored: the agent crops and scales) and each vector key (``proprio``, ...) float32
-    ``(B, *shape)``. ``action`` float32 ``(B, act_dim)``; ``reward`` and ``terminated`` float32
-    ``(B,)`` (``terminated`` 0.0 or 1.0), as in :class:`mintime.replay.Batch`; it unpacks the
-    same way: ``obs, action, reward, next_obs, terminated = batch``.
-    """
-
-    obs: dict[str, torch.Tensor]
-    action: torch.Tensor
-    reward: torch.Tensor
-    next_obs: dict[str, torch.Tensor]
-    terminated: torch.Tensor
 
 
 def _shape(space: Any) -> tuple[int, ...]:
@@ -87,8 +83,7 @@ class PixelReplayBuffer:
         frame_channels: int = 3,
         frame_capacity: int | None = None,
     ) -> None:
-        if capacity <= 0:
-            raise ValueError(f"replay capacity must be positive, got {capacity}")
+        capacity = check_capacity(capacity)
         spaces = dict(observation_space.spaces)
         if PIXELS_KEY not in spaces:
             raise ValueError(f"observation_space has no {PIXELS_KEY!r} entry: {list(spaces)}")
@@ -101,7 +96,7 @@ class PixelReplayBuffer:
                 f"pixels must be (k * {frame_channels}, H, W) for a stack of k frames, "
                 f"got {pixel_shape}"
             )
-        self.capacity = int(capacity)
+        self.capacity = capacity
         self.pixel_shape = pixel_shape
         self.frame_channels = int(frame_channels)
         self.stack = pixel_shape[0] // frame_channels  # k: frames per observation
@@ -272,23 +267,24 @@ class PixelReplayBuffer:
         return pixels.reshape(self.stack, *self.frame_shape)
 
     # ----------------------------------------------------------------------------- sampling
-    def sample(self, batch_size: int) -> PixelBatch:
+    def sample(self, batch_size: int) -> Batch:
         """A batch drawn uniformly with replacement from the valid transitions.
 
         The indices come from the buffer's own seeded RNG: the sequence of batches is a
-        function of the seed and of the sequence of ``add`` calls alone.
+        function of the seed and of the sequence of ``add`` calls alone. ``obs`` / ``next_obs``
+        are dicts: ``pixels`` uint8 ``(B, k * 3, H, W)`` (contiguous, values as stored) and each
+        vector key float32 ``(B, *shape)``.
         """
-        if self._size == 0:
-            raise ValueError("cannot sample from an empty replay buffer")
-        idx = (self._tail + self._rng.integers(0, self._size, size=batch_size)) % self.capacity
+        offsets = draw_offsets(self._rng, self._size, batch_size)
+        idx = (self._tail + offsets) % self.capacity  # valid slots: tail .. head - 1, wrapping
         obs = self._gather(idx, self._obs_frames, self._vectors)
         next_obs = self._gather(idx, self._next_frames, self._next_vectors)
-        return PixelBatch(
+        return Batch(
             obs=obs,
-            action=self._to_device(torch.from_numpy(self._action.take(idx, axis=0))),
-            reward=self._to_device(torch.from_numpy(self._reward.take(idx))),
+            action=to_device(torch.from_numpy(self._action.take(idx, axis=0)), self.device),
+            reward=to_device(torch.from_numpy(self._reward.take(idx)), self.device),
             next_obs=next_obs,
-            terminated=self._to_device(torch.from_numpy(self._terminated.take(idx))),
+            terminated=to_device(torch.from_numpy(self._terminated.take(idx)), self.device),
         )
 
     def _gather(
@@ -296,15 +292,11 @@ class PixelReplayBuffer:
     ) -> dict[str, torch.Tensor]:
         slots = torch.from_numpy(frame_numbers[idx] % self.frame_capacity).reshape(-1)
         pixels = self._frames_t.index_select(0, slots).view(len(idx), *self.pixel_shape)
-        out = {PIXELS_KEY: self._to_device(pixels)}
+        out = {PIXELS_KEY: to_device(pixels, self.device)}  # index_select / take copy
         for key, store in vectors.items():
             vec = torch.from_numpy(store.take(idx, axis=0)).view(len(idx), *self.vector_shapes[key])
-            out[key] = self._to_device(vec)
+            out[key] = to_device(vec, self.device)
         return out
-
-    def _to_device(self, t: torch.Tensor) -> torch.Tensor:
-        # Fresh tensors (index_select / take copy), so nothing aliases the buffer.
-        return t.to(self.device, non_blocking=True) if self.device.type != "cpu" else t
 
     # ----------------------------------------------------------------------------- resume
     def _layout(self) -> dict[str, Any]:
@@ -328,8 +320,7 @@ class PixelReplayBuffer:
         rows = self._rows
 
         def arr(a: np.ndarray, n: int) -> torch.Tensor:
-            t = torch.from_numpy(a[:n])
-            return t.clone() if copy else t
+            return saved_rows(a, n, copy)
 
         return {
             **self._layout(),
@@ -353,8 +344,9 @@ class PixelReplayBuffer:
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         """Restore a :meth:`state_dict` (tensors or NumPy arrays) into this buffer.
 
-        Raises ``ValueError`` for a buffer of another layout (capacity, frame capacity, shapes):
-        resizing would change what gets overwritten, and so the resumed run.
+        Raises :class:`~mintime.errors.UserError` for a buffer of another layout (capacity,
+        frame capacity, shapes: resizing would change what gets overwritten, and so the resumed
+        run) or a corrupt state.
         """
         saved = {
             "capacity": int(state["capacity"]),
@@ -366,29 +358,19 @@ class PixelReplayBuffer:
             },
             "act_dim": int(state["act_dim"]),
         }
-        if saved != self._layout():
-            raise ValueError(
-                f"replay state layout {saved} does not match this buffer's {self._layout()}"
-            )
+        check_layout(saved, self._layout())
         rows, size, head = int(state["rows"]), int(state["size"]), int(state["head"])
         written = int(state["frames_written"])
         frames = min(written, self.frame_capacity)
         if not (0 <= size <= rows <= self.capacity and 0 <= head < self.capacity and written >= 0):
-            raise ValueError(f"corrupt replay state: rows={rows}, size={size}, head={head}")
+            raise UserError(f"corrupt replay state: rows={rows}, size={size}, head={head}")
 
-        def put(dst: np.ndarray, src: Any, n: int, name: str) -> None:
-            src = np.asarray(src)
-            if src.shape[:1] != (n,) or src.shape[1:] != dst.shape[1:]:
-                raise ValueError(f"corrupt replay state: {name!r} has shape {src.shape}")
-            dst[:n] = src
-            dst[n:] = 0
-
-        put(self._frames, state["frames"], frames, "frames")
+        restore_rows(self._frames, state["frames"], frames, "frames")
         for name in ("obs_frames", "next_frames", "oldest", "action", "reward", "terminated"):
-            put(getattr(self, "_" + name), state[name], rows, name)
+            restore_rows(getattr(self, "_" + name), state[name], rows, name)
         for key in self._vectors:
-            put(self._vectors[key], state["vectors"][key], rows, key)
-            put(self._next_vectors[key], state["next_vectors"][key], rows, key)
+            restore_rows(self._vectors[key], state["vectors"][key], rows, key)
+            restore_rows(self._next_vectors[key], state["next_vectors"][key], rows, key)
         self._rows, self._size, self._head, self._frames_written = rows, size, head, written
         last = state["last_next"]
         self._last_next = None if last is None else [int(x) for x in last]
