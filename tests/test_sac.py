@@ -164,60 +164,50 @@ def test_polyak_target_update() -> None:
     assert not any(p.requires_grad for p in agent.target_critic.parameters())
 
 
-def ref_critic_loss(agent: SAC, batch: Batch, alpha: torch.Tensor, eps_next: torch.Tensor):
-    """The textbook SAC critic loss, with autograd (the reference for the hand-written one)."""
-    with torch.no_grad():
-        mean, log_std = agent.actor(batch.next_obs)
-        next_a, next_logp = squashed_sample(mean, log_std, eps_next)
-        q_next = agent.target_critic(batch.next_obs, next_a).amin(0)
-        y = batch.reward + 0.99 * (1 - batch.terminated) * (q_next - alpha * next_logp)
-    q = agent.critic(batch.obs, batch.action)
-    return 0.5 * ((q - y) ** 2).mean(-1).sum()
-
-
-def ref_actor_loss(actor, critic, obs: torch.Tensor, alpha: torch.Tensor, eps: torch.Tensor):
-    mean, log_std = actor(obs)
-    a, logp = squashed_sample(mean, log_std, eps)
-    return (alpha * logp - critic(obs, a).amin(0)).mean(), logp
-
-
 @pytest.mark.parametrize("batch_size", [32, 7])
 def test_update_gradients_match_autograd(batch_size) -> None:
+    """update's hand-written backward pass against autograd on SAC.losses, the textbook
+    formulation, with the same noise."""
     agent = SAC(OBS, ACT, SMALL, seed=6)
     for i in range(3):  # a non-trivial state: the actor head is no longer zero, alpha moved
         agent.update(make_batch(n=batch_size, seed=i))
     with torch.no_grad():  # push some log_std outside the clamp range: its gradient must be 0
         agent.actor.biases[-1][..., ACT] = 5.0
     before = copy.deepcopy(agent)
-    gen = copy.deepcopy(agent._update_gen)
+    gen = copy.deepcopy(agent._update_gen)  # the noise this update will draw
     batch = make_batch(n=batch_size, seed=10)
     metrics = agent.update(batch)
-    eps_next = torch.randn(batch_size, ACT, generator=gen)
-    eps = torch.randn(batch_size, ACT, generator=gen)
     alpha = before.log_alpha.detach().exp()
     tol = dict(rtol=1e-4, atol=1e-6)
 
     # Critics: the gradient of the critic loss alone (the actor step adds nothing to it).
-    critic_loss = ref_critic_loss(before, batch, alpha, eps_next)
+    ref = before.losses(batch, generator=copy.deepcopy(gen))
+    critic_loss = ref["critic_loss"]
     expected = torch.autograd.grad(critic_loss, list(before.critic.parameters()))
     for p, g in zip(agent.critic.parameters(), expected, strict=True):
         torch.testing.assert_close(p.grad, g, **tol)
     torch.testing.assert_close(metrics["critic_loss"], critic_loss.detach(), **tol)
     q_mean = before.critic(batch.obs, batch.action).mean().detach()
     torch.testing.assert_close(metrics["q_mean"], q_mean, **tol)
+    torch.testing.assert_close(ref["q_mean"], q_mean, **tol)
+    torch.testing.assert_close(ref["alpha"], alpha)
 
-    # Actor: through the critics *after* their step (agent.critic now), from the old actor.
-    actor_loss, logp = ref_actor_loss(before.actor, agent.critic, batch.obs, alpha, eps)
-    expected = torch.autograd.grad(actor_loss, list(before.actor.parameters()))
+    # Actor: through the critics *after* their step (agent.critic now), from the old actor:
+    # the losses of an agent holding the old actor and the stepped critics.
+    mid = copy.deepcopy(before)
+    mid.critic.load_state_dict(agent.critic.state_dict())
+    ref = mid.losses(batch, generator=copy.deepcopy(gen))
+    actor_loss = ref["actor_loss"]
+    expected = torch.autograd.grad(actor_loss, list(mid.actor.parameters()))
     for p, g in zip(agent.actor.parameters(), expected, strict=True):
         torch.testing.assert_close(p.grad, g, **tol)
     assert torch.equal(agent.actor.weights[-1].grad[..., ACT], torch.zeros(1, 64))  # clamped
     torch.testing.assert_close(metrics["actor_loss"], actor_loss.detach(), **tol)
-    torch.testing.assert_close(metrics["entropy"], -logp.mean().detach(), **tol)
+    torch.testing.assert_close(metrics["entropy"], ref["entropy"], **tol)
 
     # Temperature: d/dlog_alpha of -(log_alpha * (logp + target_entropy)).mean().
-    alpha_loss = -(before.log_alpha * (logp.detach() + agent.target_entropy)).mean()
-    (expected,) = torch.autograd.grad(alpha_loss, [before.log_alpha])
+    alpha_loss = ref["alpha_loss"]
+    (expected,) = torch.autograd.grad(alpha_loss, [mid.log_alpha])
     torch.testing.assert_close(agent.log_alpha.grad, expected, **tol)
     torch.testing.assert_close(metrics["alpha_loss"], alpha_loss.detach(), **tol)
     torch.testing.assert_close(metrics["alpha"], alpha)
@@ -230,6 +220,39 @@ def test_update_gradients_match_autograd(batch_size) -> None:
     ref_opt.step()
     for p, q in zip(before.critic.parameters(), agent.critic.parameters(), strict=True):
         torch.testing.assert_close(p, q, rtol=0, atol=1e-6)
+
+
+def test_losses_are_the_textbook_ones_and_leave_the_agent_alone() -> None:
+    """SAC.losses computed from the definitions here, with the same noise; calling it changes
+    neither the agent's parameters nor its random stream."""
+    agent = SAC(OBS, ACT, SMALL, seed=15)
+    for i in range(2):
+        agent.update(make_batch(seed=i))
+    twin = copy.deepcopy(agent)
+    batch = make_batch(seed=3)
+    gen = torch.Generator().manual_seed(5)
+    out = agent.losses(batch, generator=copy.deepcopy(gen))
+    assert set(out) == {"critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q_mean"}
+    eps_next, eps = torch.randn(32, ACT, generator=gen), torch.randn(32, ACT, generator=gen)
+    alpha = agent.log_alpha.detach().exp()
+    with torch.no_grad():
+        next_a, next_logp = squashed_sample(*agent.actor(batch.next_obs), eps_next)
+        q_next = agent.target_critic(batch.next_obs, next_a).amin(0)
+        y = batch.reward + 0.99 * (1 - batch.terminated) * (q_next - alpha * next_logp)
+        q = agent.critic(batch.obs, batch.action)
+        a, logp = squashed_sample(*agent.actor(batch.obs), eps)
+        actor_loss = (alpha * logp - agent.critic(batch.obs, a).min(dim=0).values).mean()
+    torch.testing.assert_close(out["critic_loss"], 0.5 * ((q - y) ** 2).mean(-1).sum())
+    torch.testing.assert_close(out["actor_loss"], actor_loss)
+    alpha_loss = -(agent.log_alpha * (logp + agent.target_entropy)).mean()
+    torch.testing.assert_close(out["alpha_loss"], alpha_loss)
+    torch.testing.assert_close(out["entropy"], -logp.mean())
+    assert out["critic_loss"].requires_grad and out["actor_loss"].requires_grad
+    assert all(torch.equal(x, y) for x, y in zip(params(agent), params(twin), strict=True))
+    batch = make_batch(seed=4)
+    agent.update(batch)
+    twin.update(batch)
+    assert all(torch.equal(x, y) for x, y in zip(params(agent), params(twin), strict=True))
 
 
 def test_actor_step_leaves_critic_gradients_and_weights_alone() -> None:

@@ -30,8 +30,8 @@ And what it adds on purpose:
   - the optimizers are fused Adam kernels and the Polyak update one multi-tensor ``lerp``;
   - nothing in the hot path leaves torch (no ``.item()``, no NumPy).
 
-  The autograd formulation (the obvious one) is kept as :meth:`SAC.losses`, and the tests check
-  the hand-written gradients against it.
+  The autograd formulation (the obvious one) is :meth:`SAC.losses`, and the tests check that
+  the hand-written gradients equal its autograd gradients.
 * Determinism: network init and every random draw come from generators seeded from ``seed``;
   nothing touches torch's global RNG, and the generators' states are in :meth:`SAC.state_dict`.
 """
@@ -420,6 +420,48 @@ class SAC:
         return batch.reward + self.config.gamma * (1.0 - batch.terminated) * (
             q_next - alpha * next_logp
         )
+
+    def losses(
+        self, batch: Batch, generator: torch.Generator | None = None
+    ) -> dict[str, torch.Tensor]:
+        """SAC's three losses on ``batch``, written plainly with autograd: the readable
+        reference for :meth:`update`, whose hand-written backward pass must give exactly their
+        gradients (``tests/test_sac.py`` checks it). Nothing is stepped; not on the hot path.
+
+        The noise comes from ``generator`` in :meth:`update`'s order: ``eps'`` for
+        ``a' ~ pi(.|s')``, then ``eps`` for ``a ~ pi(.|s)``. A copy of the agent's update
+        generator taken before an update gives that update's noise; the default (a fresh
+        generator seeded 0) leaves the agent's own stream alone.
+
+        Returns :meth:`update`'s keys: ``critic_loss`` (its gradient trains the critics),
+        ``actor_loss`` (the actor), ``alpha_loss`` (``log_alpha``), with their autograd graphs,
+        and detached ``alpha``, ``entropy``, ``q_mean``. All three losses use the networks as
+        they are now; :meth:`update`'s actor step sees the critics *after* its critic step.
+        """
+        gen = generator if generator is not None else torch.Generator(self.device).manual_seed(0)
+        alpha = self.log_alpha.detach().exp()
+
+        # Critics: 0.5 * (MSE_1 + MSE_2) to y = r + gamma (1 - terminated) (min Q_targ - alpha
+        # logp'), with no gradient through y (critic_target draws eps' from gen).
+        y = self.critic_target(batch, generator=gen)
+        q = self.critic(batch.obs, batch.action)  # (2, B)
+        critic_loss = 0.5 * (q - y).square().mean(-1).sum()
+
+        # Actor: E[alpha * logp(a|s) - min_i Q_i(s, a)], a = tanh(mean + std * eps).
+        eps = torch.randn((batch.obs.shape[0], self.act_dim), generator=gen, device=self.device)
+        a, logp = squashed_sample(*self.actor(batch.obs), eps)
+        actor_loss = (alpha * logp - self.critic(batch.obs, a).amin(0)).mean()
+
+        # Temperature: -(log_alpha * (logp + H_target)), the policy's logp taken as data.
+        alpha_loss = -(self.log_alpha * (logp.detach() + self.target_entropy)).mean()
+        return {
+            "critic_loss": critic_loss,
+            "actor_loss": actor_loss,
+            "alpha_loss": alpha_loss,
+            "alpha": alpha,
+            "entropy": -logp.detach().mean(),
+            "q_mean": q.detach().mean(),
+        }
 
     def _workspace(self, batch_size: int) -> _Workspace:
         ws = self._workspaces.get(batch_size)
