@@ -2,7 +2,9 @@
 
 Read top to bottom: config -> networks -> squashed-Gaussian sampling -> the hand-written
 backward pass -> the agent, whose :meth:`SAC.update` is one gradient step in the order critic,
-actor, temperature, target networks.
+actor, temperature, target networks. It is one concept in one file (~700 lines, over the
+project's ~500 on purpose): the algorithm readable top to bottom, as CleanRL's, with the
+hand-written backward next to the autograd reference (:meth:`SAC.losses`) it must equal.
 
 What the paper fixes (Appendix A.1/A.2) and this file implements:
 
