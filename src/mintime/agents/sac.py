@@ -2,7 +2,9 @@
 
 Read top to bottom: config -> networks -> squashed-Gaussian sampling -> the hand-written
 backward pass -> the agent, whose :meth:`SAC.update` is one gradient step in the order critic,
-actor, temperature, target networks.
+actor, temperature, target networks. It is one concept in one file (~700 lines, over the
+project's ~500 on purpose): the algorithm readable top to bottom, as CleanRL's, with the
+hand-written backward next to the autograd reference (:meth:`SAC.losses`) it must equal.
 
 What the paper fixes (Appendix A.1/A.2) and this file implements:
 
@@ -30,8 +32,8 @@ And what it adds on purpose:
   - the optimizers are fused Adam kernels and the Polyak update one multi-tensor ``lerp``;
   - nothing in the hot path leaves torch (no ``.item()``, no NumPy).
 
-  The autograd formulation (the obvious one) is kept as :meth:`SAC.losses`, and the tests check
-  the hand-written gradients against it.
+  The autograd formulation (the obvious one) is :meth:`SAC.losses`, and the tests check that
+  the hand-written gradients equal its autograd gradients.
 * Determinism: network init and every random draw come from generators seeded from ``seed``;
   nothing touches torch's global RNG, and the generators' states are in :meth:`SAC.state_dict`.
 """
@@ -51,6 +53,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from mintime.agents.configs import SACConfig
+from mintime.errors import UserError
 
 if TYPE_CHECKING:
     from mintime.replay import Batch
@@ -67,7 +70,7 @@ Layers = Sequence[tuple[torch.Tensor, torch.Tensor]]
 
 
 # ------------------------------------------------------------------------------------- networks
-def _init_uniform_(t: torch.Tensor, fan_in: int, gen: torch.Generator) -> None:
+def init_uniform_(t: torch.Tensor, fan_in: int, gen: torch.Generator) -> None:
     """PyTorch's nn.Linear default init, U(-1/sqrt(fan_in), 1/sqrt(fan_in)), from ``gen``."""
     bound = 1.0 / math.sqrt(fan_in)
     with torch.no_grad():
@@ -89,8 +92,8 @@ class StackedMLP(nn.Module):
         self.biases = nn.ParameterList()
         for n_in, n_out in itertools.pairwise(sizes):
             w, b = torch.empty(n, n_in, n_out), torch.empty(n, 1, n_out)
-            _init_uniform_(w, n_in, gen)
-            _init_uniform_(b, n_in, gen)
+            init_uniform_(w, n_in, gen)
+            init_uniform_(b, n_in, gen)
             self.weights.append(nn.Parameter(w))
             self.biases.append(nn.Parameter(b))
 
@@ -251,12 +254,12 @@ class _Workspace:
 
 
 # ------------------------------------------------------------------------------------- agent
-def _seeds(seed: int, n: int) -> list[int]:
+def derive_seeds(seed: int, n: int) -> list[int]:
     """``n`` independent 63-bit seeds derived from one user seed."""
     return [int(s) >> 1 for s in np.random.SeedSequence(seed).generate_state(n, dtype=np.uint64)]
 
 
-def _adam(params, lr: float, betas: tuple[float, float]) -> torch.optim.Adam:
+def make_adam(params, lr: float, betas: tuple[float, float]) -> torch.optim.Adam:
     """Adam as one fused kernel per step where this torch supports it (CPU: torch >= 2.4)."""
     params = list(params)
     try:
@@ -328,7 +331,7 @@ class SAC:
         self.obs_dim, self.act_dim = int(obs_dim), int(act_dim)
         self.device = torch.device(device)
         self.seed = int(seed)
-        init_seed, update_seed, act_seed = _seeds(self.seed, 3)
+        init_seed, update_seed, act_seed = derive_seeds(self.seed, 3)
 
         # Networks are initialised on CPU from a private generator: no global RNG involved.
         init_gen = torch.Generator().manual_seed(init_seed)
@@ -344,9 +347,9 @@ class SAC:
         self._update_gen = torch.Generator(self.device).manual_seed(update_seed)
         self._act_gen = torch.Generator(self.device).manual_seed(act_seed)
 
-        self.actor_opt = _adam(self.actor.parameters(), config.actor_lr, config.betas)
-        self.critic_opt = _adam(self.critic.parameters(), config.critic_lr, config.betas)
-        self.alpha_opt = _adam([self.log_alpha], config.alpha_lr, config.betas)
+        self.actor_opt = make_adam(self.actor.parameters(), config.actor_lr, config.betas)
+        self.critic_opt = make_adam(self.critic.parameters(), config.critic_lr, config.betas)
+        self.alpha_opt = make_adam([self.log_alpha], config.alpha_lr, config.betas)
 
         # Fixed gradient buffers: update() writes them and the optimizers read them.
         params = [*self.actor.parameters(), *self.critic.parameters(), self.log_alpha]
@@ -419,6 +422,48 @@ class SAC:
         return batch.reward + self.config.gamma * (1.0 - batch.terminated) * (
             q_next - alpha * next_logp
         )
+
+    def losses(
+        self, batch: Batch, generator: torch.Generator | None = None
+    ) -> dict[str, torch.Tensor]:
+        """SAC's three losses on ``batch``, written plainly with autograd: the readable
+        reference for :meth:`update`, whose hand-written backward pass must give exactly their
+        gradients (``tests/test_sac.py`` checks it). Nothing is stepped; not on the hot path.
+
+        The noise comes from ``generator`` in :meth:`update`'s order: ``eps'`` for
+        ``a' ~ pi(.|s')``, then ``eps`` for ``a ~ pi(.|s)``. A copy of the agent's update
+        generator taken before an update gives that update's noise; the default (a fresh
+        generator seeded 0) leaves the agent's own stream alone.
+
+        Returns :meth:`update`'s keys: ``critic_loss`` (its gradient trains the critics),
+        ``actor_loss`` (the actor), ``alpha_loss`` (``log_alpha``), with their autograd graphs,
+        and detached ``alpha``, ``entropy``, ``q_mean``. All three losses use the networks as
+        they are now; :meth:`update`'s actor step sees the critics *after* its critic step.
+        """
+        gen = generator if generator is not None else torch.Generator(self.device).manual_seed(0)
+        alpha = self.log_alpha.detach().exp()
+
+        # Critics: 0.5 * (MSE_1 + MSE_2) to y = r + gamma (1 - terminated) (min Q_targ - alpha
+        # logp'), with no gradient through y (critic_target draws eps' from gen).
+        y = self.critic_target(batch, generator=gen)
+        q = self.critic(batch.obs, batch.action)  # (2, B)
+        critic_loss = 0.5 * (q - y).square().mean(-1).sum()
+
+        # Actor: E[alpha * logp(a|s) - min_i Q_i(s, a)], a = tanh(mean + std * eps).
+        eps = torch.randn((batch.obs.shape[0], self.act_dim), generator=gen, device=self.device)
+        a, logp = squashed_sample(*self.actor(batch.obs), eps)
+        actor_loss = (alpha * logp - self.critic(batch.obs, a).amin(0)).mean()
+
+        # Temperature: -(log_alpha * (logp + H_target)), the policy's logp taken as data.
+        alpha_loss = -(self.log_alpha * (logp.detach() + self.target_entropy)).mean()
+        return {
+            "critic_loss": critic_loss,
+            "actor_loss": actor_loss,
+            "alpha_loss": alpha_loss,
+            "alpha": alpha,
+            "entropy": -logp.detach().mean(),
+            "q_mean": q.detach().mean(),
+        }
 
     def _workspace(self, batch_size: int) -> _Workspace:
         ws = self._workspaces.get(batch_size)
@@ -595,7 +640,7 @@ class SAC:
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore :meth:`state_dict` in place (parameters are copied into, never replaced)."""
         if (state["obs_dim"], state["act_dim"]) != (self.obs_dim, self.act_dim):
-            raise ValueError(
+            raise UserError(
                 f"agent state is for obs_dim={state['obs_dim']}, act_dim={state['act_dim']}, "
                 f"not {self.obs_dim}, {self.act_dim}"
             )
