@@ -61,7 +61,7 @@ def make_learner(config: TrainConfig, env: Any, seed: dict[str, int], device: to
     act_dim = int(np.prod(env.action_space.shape))
     if isinstance(space, gym.spaces.Dict):
         from mintime.agents.pixel_sac import PixelSAC
-        from mintime.agents.replay import PixelReplayBuffer
+        from mintime.replay import PixelReplayBuffer
 
         proprio = int(np.prod(space["proprio"].shape)) if "proprio" in space.spaces else 0
         # Robot-style tasks observe their previous action; the networks then take it in too.
