@@ -205,7 +205,8 @@ def act_latency(fn, seconds: float = 1.0) -> float:
 # -------------------------------------------------------------------------------- main
 # ------------------------------------------------------------------------- training loop
 def loop_rates(steps: int, warmup: int = 1000) -> dict[str, float]:
-    """Env steps/s of the whole training loop, mintime's `Trainer` vs SB3's `SAC.learn`.
+    """Env steps/s of the whole training loop, mintime's sync `ActorLoop` (what `mintime
+    train` runs) vs SB3's `SAC.learn`.
 
     Both train reacher-easy (min-time, time limit 1000) from scratch for `warmup` + `steps` env
     steps with Appendix A.1's settings (updates every 2 env steps after the warm-up) on the
@@ -220,16 +221,18 @@ def loop_rates(steps: int, warmup: int = 1000) -> dict[str, float]:
 
     import mintime
     from mintime.config import TrainConfig
-    from mintime.loop import Trainer
     from mintime.rundir import RunDir
+    from mintime.training import build_loop
 
     total = warmup + steps
     config = TrainConfig(env="reacher-easy", steps=total, warmup=warmup, device="cpu",
                          threads=torch.get_num_threads())
     with tempfile.TemporaryDirectory() as tmp:
-        trainer = Trainer(config, RunDir.create(Path(tmp) / "run", config), quiet=True)
+        # (own_process: --threads and denormal flushing, as `mintime train` sets them)
+        loop = build_loop(config, RunDir.create(Path(tmp) / "run", config), quiet=True,
+                          own_process=True)
         start = time.perf_counter()
-        trainer.train()
+        loop.train()
         ours = total / (time.perf_counter() - start)
 
     env = mintime.make("reacher-easy", formulation="min-time", seed=0)
@@ -348,7 +351,7 @@ def main() -> None:
         print("| loop                                  | env steps/s | vs SB3 |")
         print("|---------------------------------------|-------------|--------|")
         print(f"| {'stable-baselines3 SAC.learn':<37} | {loop['sb3']:11.1f} | 1.00x |")
-        print(f"| {'mintime train (Trainer)':<37} | {loop['mintime']:11.1f} | "
+        print(f"| {'mintime train (sync loop)':<37} | {loop['mintime']:11.1f} | "
               f"{loop['mintime'] / loop['sb3']:5.2f}x |")
 
     if args.json is not None:

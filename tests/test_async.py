@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from mintime.async_loop import SharedPolicy
 from mintime.cli import main
+from mintime.loops.learner_process import SharedPolicy
 
 FAST = ["--env", "dot-reacher-easy", "--env-kwargs", "pos_tolerance:0.5", "vel_tolerance:0.3",
         "--time-limit", "20", "--hidden", "16,16", "--warmup", "100", "--batch-size", "32",

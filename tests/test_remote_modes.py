@@ -253,3 +253,50 @@ def test_env_server_answers_a_resent_request_from_its_cache_and_ignores_bad_toke
         stop.set()
         thread.join()
         server._socket.close()
+
+
+def test_a_diverging_learner_exits_1_naming_the_step_and_keeps_its_checkpoint(tmp_path):
+    """`mintime learner` ends a non-finite loss as every mode does (exit 1, one line, the last
+    good checkpoint kept). An absurd critic step size in the robot's hello (as the sweep's
+    failure test uses) passes the config's checks and diverges within a few updates."""
+    import mintime
+    from mintime.config import TrainConfig
+    from mintime.remote import RobotEndpoint
+    from mintime.remote.payloads import robot_hello, transition_arrays
+
+    address = f"tcp://127.0.0.1:{free_port()}"
+    learner_dir = tmp_path / "learner"
+    serve = spawn("learner", "--listen", address, "--token", TOKEN, "--run-dir",
+                  str(learner_dir), "--checkpoint-every", "50", "--quiet")
+    config = TrainConfig(env="dot-reacher-easy", hidden=(16, 16), warmup=100, batch_size=32,
+                         critic_lr=1e30, threads=1)
+    env = mintime.make("dot-reacher-easy", time_limit=20)
+    rng = np.random.default_rng(0)
+    robot = RobotEndpoint.connect(address, TOKEN,
+                                  hello=robot_hello(config, env.observation_space,
+                                                    env.action_space))
+
+    def send(n: int) -> None:
+        for _ in range(n):
+            obs, next_obs = rng.standard_normal((2, 4)).astype(np.float32)
+            robot.send(transition_arrays(obs, rng.uniform(-1, 1, 2), -1.0, next_obs, False))
+
+    try:
+        send(60)  # a good checkpoint first (no update yet: the warm-up is 100)
+        wait_for(lambda: robot.poll(0.01) is None and persisted(learner_dir) >= 50,
+                 what="the learner's first checkpoint")
+        good = sorted(p.name for p in (learner_dir / "checkpoints").glob("step_*.pt"))
+        send(100)
+        wait_for(lambda: robot.poll(0.01) is None and serve.poll() is not None,
+                 what="the learner to stop")
+    finally:
+        robot.close()
+        env.close()
+    status, err = finish(serve)
+    assert status == 1, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "non-finite" in lines[0] and "checkpoint" in lines[0], err
+    assert "at step" in lines[0] and "Traceback" not in err
+    kept = {p.name for p in (learner_dir / "checkpoints").glob("step_*.pt")}
+    assert good and set(good) <= kept
+    assert not (learner_dir / "summary.json").exists()

@@ -14,7 +14,7 @@ import pytest
 
 from mintime.cli import main
 from mintime.config import TrainConfig, load_config
-from mintime.loop import EPISODE_COLUMNS
+from mintime.loops.actor import EPISODE_COLUMNS
 from tests.processes import spawn, wait_for
 
 # A small, fast run: dot-reacher with a large goal region and a short time limit has many

@@ -155,3 +155,68 @@ class TimingStats:
             "overrun_fraction": overruns / lateness.size if lateness.size else 0.0,
             "overrun_tolerance": self.tolerance,
         }
+
+
+class Pacer:
+    """The real-time side of a control loop: the fixed-period clock (`--realtime`, `dt`), the
+    measurement of every cycle, the over-run reports and the scheduler.
+
+    With `clock` False (no `--realtime`, or a robot task that paces its own command cycles)
+    cycles start when the previous one ends and are only measured, never delayed.
+    """
+
+    def __init__(self, dt: float, clock: bool, realtime_priority: bool) -> None:
+        self.dt = dt
+        self.rate = Rate(dt) if clock else None
+        self.timing = TimingStats(dt if clock else None)
+        self.realtime_priority = realtime_priority
+        self.scheduler = "normal"  # the control thread's: "fifo" with the realtime priority
+        self.cycles = 0
+        self._last_report = -float("inf")
+
+    def begin(self, paced: bool) -> None:
+        """Before the first cycle. `paced`: a clock runs (this one or the task's own)."""
+        if not paced:
+            return
+        if self.rate is not None:
+            self.rate.restart()  # a resumed run's clock starts on its first cycle
+        # A full garbage collection walks every object (torch's and gymnasium's modules
+        # included: tens of ms). Objects alive now are frozen out of it, so a collection in
+        # the loop only walks what the loop allocated.
+        import gc
+
+        gc.collect()
+        gc.freeze()
+        if self.realtime_priority:
+            self.scheduler = request_realtime_priority()
+
+    def end(self) -> None:
+        if self.scheduler == "fifo":
+            release_realtime_priority()
+
+    def next_tick(self) -> Tick:
+        """Wait for the next cycle's start (with the clock), or start it now."""
+        self.cycles += 1
+        if self.rate is not None:
+            return self.rate.wait_next()
+        now = time.perf_counter()
+        return Tick(self.cycles - 1, now, now)
+
+    def record(self, tick: Tick, latency: float, step: int) -> None:
+        """Count the cycle; an over-run is reported on stderr, at most once a second so that
+        a slow machine does not flood the terminal."""
+        self.timing.add(tick, latency)
+        if self.rate is None or tick.lateness <= self.rate.tolerance:
+            return
+        now = time.perf_counter()
+        if now - self._last_report >= 1.0:
+            import sys
+
+            self._last_report = now
+            print(f"over-run: cycle at step {step:,} started {tick.lateness * 1e3:.1f} ms late "
+                  f"(dt {self.dt * 1e3:g} ms; {self.rate.overruns} over-run(s) so far)",
+                  file=sys.stderr)
+
+    def summary(self) -> dict[str, Any]:
+        """This session's timing (since the start or the resume) and the scheduler."""
+        return {**self.timing.summary(), "scheduler": self.scheduler}

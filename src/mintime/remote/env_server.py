@@ -34,13 +34,12 @@ from typing import Any
 import numpy as np
 import zmq
 
-from mintime.async_loop import AsyncTrainer
 from mintime.envs.base import GoalEnv
 from mintime.errors import UserError
 from mintime.remote import wire
 from mintime.remote.endpoints import _count_rejection, _recv_frames, _socket_options
 from mintime.remote.spaces import from_json_bytes, json_bytes, space_from_dict, space_to_dict
-from mintime.remote.wire import CALL, REPLY, MessageError, TransportError
+from mintime.remote.wire import CALL, REPLY, MessageError, TransportError, token_from
 
 RESEND_AFTER = 1.0
 CALL_TIMEOUT = 10.0
@@ -299,16 +298,4 @@ def add_arguments(parser: Any) -> None:
 
 
 def command(args: Any) -> int:
-    from mintime.remote.learner import token_from
-
     return EnvServer(args.listen, token_from(args), args.quiet).serve()
-
-
-
-class RemoteTrainer(AsyncTrainer):
-    """`--mode remote`: `--mode async` with the GoalEnv on an env server."""
-
-    def _make_env(self, seed: int) -> Any:
-        if not self.token:
-            raise UserError("--mode remote needs --token SECRET (or MINTIME_TOKEN)")
-        return make_remote(self.config, self.token, seed)

@@ -81,3 +81,13 @@ def load_policy_arrays(agent: Any, arrays: Mapping[str, np.ndarray]) -> None:
     with torch.no_grad():
         for tensor, value in staged:
             tensor.copy_(torch.from_numpy(np.asarray(value)).to(tensor.dtype))
+
+
+def robot_hello(config: Any, observation_space: Any, action_space: Any) -> dict[str, np.ndarray]:
+    """What the robot side says first: its run's config (a `TrainConfig`) and its task's
+    spaces."""
+    from mintime.remote.spaces import json_bytes, space_to_dict
+
+    return {"config": json_bytes(config.to_dict()),
+            "spaces": json_bytes({"observation": space_to_dict(observation_space),
+                                  "action": space_to_dict(action_space)})}

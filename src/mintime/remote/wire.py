@@ -92,6 +92,19 @@ def token_key(token: str | bytes) -> bytes:
     return key
 
 
+def token_from(args: Any) -> str:
+    """A command's `--token`, else $MINTIME_TOKEN (which `ps` does not show); a UserError if
+    neither."""
+    import os
+
+    from mintime.errors import UserError
+
+    token = args.token or os.environ.get("MINTIME_TOKEN", "")
+    if not token:
+        raise UserError("--token SECRET (or the MINTIME_TOKEN environment variable) is needed")
+    return token
+
+
 def _mac(key: bytes, frames: Iterable[bytes | memoryview]) -> bytes:
     h = hmac.new(key, _MAC_TAG, hashlib.sha256)
     for frame in frames:

@@ -1,0 +1,224 @@
+"""The learner: the agent, its replay buffer and the update schedule, written once.
+
+Every mode runs this one class; only where it runs differs:
+
+- `--mode sync`: in the training process, called by the actor loop after each cycle
+  (`mintime.loops.handles.LocalLearner`);
+- `--mode async` / `remote`: in its own spawned process, fed by a queue, its acting weights
+  published through shared memory (`mintime.loops.learner_process`);
+- `mintime learner` (remote-local): behind the transport, fed by a `LearnerEndpoint`
+  (`mintime.loops.learner_server`).
+
+The schedule has two rules, one per kind of caller:
+
+- :meth:`Learner.updates_owed` (sync): one update each time `env_steps` crosses a multiple of
+  `update_every`, once `env_steps >= warmup` and the buffer holds a batch. A sync run makes
+  its random draws in exactly this order, so a resumed run repeats an uninterrupted one.
+- :meth:`Learner.updates_allowed` (async, remote-local): a cap of `max_updates_per_step`
+  updates per transition received after the warm-up; the learner updates while it is under
+  the cap and waits for data when it is not.
+
+A non-finite loss ends a run the same way in every mode: :meth:`Learner.update` raises
+:class:`mintime.errors.TrainingDiverged` naming the step and the update, before anything of
+that update is persisted, so the last good checkpoint is kept (exit status 1).
+
+Stacked seeds (the next step): a learner of N seeds keeps this interface with a leading seed
+axis inside. `make_agent` builds one agent whose networks are stacks of N (they already are
+stacks of 2 for the twin critics); `make_buffer` one buffer whose arrays have a leading axis
+of N; `add` takes N transitions at once and `received` becomes an array of N counts, so each
+seed's schedule counts its own steps (`updates_owed` / `updates_allowed` then return the
+updates every seed is owed: they advance together, one batched update each); the metric sums
+gain the seed axis, and `update` reports which seeds diverged.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import numpy as np
+import torch
+
+from mintime.config import TrainConfig
+from mintime.errors import TrainingDiverged, UserError
+
+#: The losses and statistics of one update, in the order they are summed and logged.
+METRIC_KEYS = ("critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q_mean")
+
+
+def seeds(seed: int) -> dict[str, int]:
+    """Independent seeds for the env, the agent, the replay buffer and the evaluation
+    episodes, from the run's one."""
+    env, agent, buffer, evaluation = np.random.SeedSequence(seed).generate_state(4)
+    return {"env": int(env), "agent": int(agent), "buffer": int(buffer),
+            "eval": int(evaluation)}
+
+
+def resolve_device(name: str) -> torch.device:
+    """`--device`: "auto" is CUDA when there is one, else the CPU."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise UserError(f"--device {name}: CUDA is not available on this machine")
+    return torch.device(name)
+
+
+def _is_dict(space: Any) -> bool:
+    import gymnasium as gym
+
+    return isinstance(space, gym.spaces.Dict)
+
+
+def make_agent(config: TrainConfig, observation_space: Any, action_space: Any, seed: int,
+               device: torch.device) -> Any:
+    """SAC for a vector observation; PixelSAC (Appendix A.2) for a `pixels` (+ `proprio`,
+    `prev_action`) dict."""
+    act_dim = int(np.prod(action_space.shape))
+    if _is_dict(observation_space):
+        from mintime.agents.pixel_sac import PixelSAC
+
+        space = observation_space
+        proprio = int(np.prod(space["proprio"].shape)) if "proprio" in space.spaces else 0
+        # Robot-style tasks observe their previous action; the networks then take it in too.
+        sac_config = dataclasses.replace(config.pixel_sac_config(),
+                                         previous_action="prev_action" in space.spaces)
+        return PixelSAC(space["pixels"].shape, proprio, act_dim, sac_config, seed=seed,
+                        device=device)
+    from mintime.agents.sac import SAC
+
+    return SAC(int(np.prod(observation_space.shape)), act_dim, config.sac_config(), seed=seed,
+               device=device)
+
+
+def make_buffer(config: TrainConfig, observation_space: Any, action_space: Any, seed: int,
+                device: torch.device, size: int | None = None) -> Any:
+    """A flat replay buffer for vectors, a frame buffer (uint8 pixels) for a dict."""
+    size = config.buffer_size if size is None else size
+    if _is_dict(observation_space):
+        from mintime.agents.replay import PixelReplayBuffer
+
+        return PixelReplayBuffer(size, observation_space, action_space, seed=seed,
+                                 device=device)
+    from mintime.replay import ReplayBuffer
+
+    return ReplayBuffer(observation_space.shape, int(np.prod(action_space.shape)), size,
+                        seed=seed, device=device)
+
+
+def divergence(what: str, step: int, updates: int, checkpoints: Any) -> TrainingDiverged:
+    """The one way a run reports a non-finite loss (`what`: which, and where)."""
+    return TrainingDiverged(f"non-finite {what} at step {step:,} (update {updates:,}); "
+                            f"stopped without saving, the last good checkpoint in "
+                            f"{checkpoints} is kept")
+
+
+class Learner:
+    """Agent + replay buffer + update schedule + metric sums + checkpoint state.
+
+    `observation_space` / `action_space` are the task's spaces, never the task: on a robot or
+    an env server there is only one task, and it is not here. `checkpoints` names where the
+    caller keeps its checkpoints (for the divergence message).
+    """
+
+    def __init__(self, config: TrainConfig, observation_space: Any, action_space: Any,
+                 device: torch.device, checkpoints: Any = "the run directory",
+                 buffer_size: int | None = None) -> None:
+        seed = seeds(config.seed)
+        self.config = config
+        self.device = device
+        self.checkpoints = checkpoints
+        self.agent = make_agent(config, observation_space, action_space, seed["agent"], device)
+        self.buffer = make_buffer(config, observation_space, action_space, seed["buffer"],
+                                  device, buffer_size)
+        self.updates = 0  # updates done, summed over resumes
+        self.received = 0  # transitions added, summed over resumes
+        self.metric_sum = torch.zeros(len(METRIC_KEYS), device=device)
+        self.metric_count = 0
+
+    # -- data --------------------------------------------------------------------------------
+    def add(self, obs: Any, action: Any, reward: float, next_obs: Any, terminated: bool
+            ) -> None:
+        """Store one transition (`terminated`, never `done`: a timeout bootstraps)."""
+        self.buffer.add(obs, action, reward, next_obs, terminated)
+        self.received += 1
+
+    # -- the schedule ------------------------------------------------------------------------
+    def updates_owed(self, env_steps_before: int, env_steps: int) -> int:
+        """Sync: the updates due after the env went from `env_steps_before` to `env_steps`
+        (one per `update_every` multiple crossed, after the warm-up, with a batch stored)."""
+        c = self.config
+        crossed = env_steps // c.update_every - env_steps_before // c.update_every
+        if crossed and env_steps >= c.warmup and len(self.buffer) >= c.batch_size:
+            return crossed
+        return 0
+
+    def updates_allowed(self) -> int:
+        """Async / remote-local: the cap on the updates done so far, `max_updates_per_step`
+        per transition received after the warm-up (never below the updates already done)."""
+        c = self.config
+        if self.received < c.warmup or len(self.buffer) < c.batch_size:
+            return self.updates
+        return max(self.updates,
+                   math.floor(c.max_updates_per_step * (self.received - c.warmup + 1)))
+
+    # -- one update --------------------------------------------------------------------------
+    def update(self, step: int) -> torch.Tensor:
+        """One SAC update on a sampled batch; its metrics (in `METRIC_KEYS` order) are added
+        to the running sums and returned. `step` is the caller's step, for the message of
+        the TrainingDiverged raised when a metric is not finite."""
+        metrics = self.agent.update(self.buffer.sample(self.config.batch_size))
+        values = torch.stack([metrics[k] for k in METRIC_KEYS])
+        self.updates += 1
+        if not bool(torch.isfinite(values).all()):
+            bad = [k for k, v in zip(METRIC_KEYS, values.tolist(), strict=True)
+                   if not np.isfinite(v)]
+            raise divergence(", ".join(bad), step, self.updates, self.checkpoints)
+        self.metric_sum += values
+        self.metric_count += 1
+        return values
+
+    def take_metrics(self) -> dict[str, float]:
+        """The metric means since the last call (empty when no update happened)."""
+        if not self.metric_count:
+            return {}
+        means = (self.metric_sum / self.metric_count).tolist()
+        self.metric_sum.zero_()
+        self.metric_count = 0
+        return dict(zip(METRIC_KEYS, means, strict=True))
+
+    # -- what is persisted -------------------------------------------------------------------
+    def state_dict(self, copy: bool = False) -> dict[str, Any]:
+        """Checkpoint state (agent with optimizers and generators, the whole buffer, counts,
+        metric sums, torch's global generator). `copy`: safe to keep while updates go on."""
+        agent = self.agent.state_dict()
+        if copy:
+            import copy as copying
+
+            agent = copying.deepcopy(agent)
+        return {"agent": agent, "buffer": self.buffer.state_dict(copy=True),
+                "learner": {"updates": self.updates, "received": self.received},
+                "metric_sum": self.metric_sum.cpu(), "metric_count": self.metric_count,
+                "torch_rng": torch.get_rng_state()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.agent.load_state_dict(state["agent"])
+        self.buffer.load_state_dict(state["buffer"])
+        self.updates = state["learner"]["updates"]
+        self.received = state["learner"]["received"]
+        if "metric_sum" in state:
+            self.metric_sum = state["metric_sum"].to(self.device)
+            self.metric_count = state["metric_count"]
+        if "torch_rng" in state:
+            torch.set_rng_state(state["torch_rng"])
+
+    def snapshot(self, env_steps: int) -> dict[str, Any]:
+        """A policy snapshot's payload (`snapshots/step_N.pt`): what `mintime evaluate` and
+        `--mode eval` load."""
+        return snapshot_payload(self.agent, env_steps, self.config)
+
+
+def snapshot_payload(agent: Any, env_steps: int, config: TrainConfig) -> dict[str, Any]:
+    """The snapshot of `agent`'s policy (for an actor that holds a policy, not a learner)."""
+    return {"env_steps": env_steps, "agent": type(agent).__name__,
+            "policy": agent.policy_state_dict(), "config": config.to_dict()}

@@ -1,0 +1,175 @@
+"""The composition root of `mintime train`: picks the mode and builds env + learner + loop.
+
+Every mode runs the one actor loop (`mintime.loops.actor.ActorLoop`); they differ only in the
+pieces built here:
+
+| `--mode`       | env                                 | learner handle (where it learns)      |
+|----------------|-------------------------------------|---------------------------------------|
+| `sync`         | the task                            | `LocalLearner`: this process          |
+| `async`        | the task                            | `LearnerProcess`: a spawned process   |
+| `remote`       | formulation here, GoalEnv on an     | `LearnerProcess`                      |
+|                | env server (`RemoteGoalEnv`)        |                                       |
+| `remote-local` | the task                            | `RemoteLearner`: `mintime learner`    |
+| `eval`         | the task                            | `PolicyOnly`: a snapshot, no learning |
+
+and the pacer (the real-time clock and `timing.csv`): every mode but plain sync has one, and
+plain sync too with `--realtime` or `--action-repeat`.
+
+Only the CLI and the sweep import this module.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Any
+
+import mintime
+from mintime.config import TrainConfig
+from mintime.curriculum import parse_curriculum
+from mintime.errors import UserError
+from mintime.learner import Learner, resolve_device, seeds
+from mintime.loops.actor import ActorLoop
+from mintime.loops.handles import LearnerHandle, LocalLearner, PolicyOnly
+from mintime.realtime import Pacer
+from mintime.rundir import RunDir
+
+
+def train(config: TrainConfig, run_dir: str | Path, quiet: bool = False,
+          token: str | None = None, own_process: bool = True) -> int:
+    """Start a new run in `run_dir` (refused if it exists); returns the exit status.
+
+    `own_process`: the caller owns this process, so torch's threads (`--threads`) and
+    denormal flushing are set for it (`mintime.runtime.configure_torch`)."""
+    run = RunDir.create(run_dir, config)
+    config = choose_time_limit(config, run)
+    return build_loop(config, run, quiet, token, own_process).train()
+
+
+def resume(run_dir: str | Path, steps: int | None = None, quiet: bool = False,
+           token: str | None = None, own_process: bool = True) -> int:
+    """Continue the run in `run_dir` from its newest valid checkpoint (`steps`: a new budget)."""
+    run = RunDir.open(run_dir)
+    config = run.config()
+    if steps is not None:
+        config = config.replace(steps=steps)
+        run.write_config(config)
+    state = run.load_checkpoint()
+    config = choose_time_limit(config, run)  # a run stopped during its diagnostic
+    if state is None:
+        print(f"warning: {run.path} has no checkpoint; starting it again from step 0",
+              file=sys.stderr)
+    return build_loop(config, run, quiet, token, own_process).train(state, resuming=True)
+
+
+def build_loop(config: TrainConfig, run: RunDir, quiet: bool = False, token: str | None = None,
+               own_process: bool = False) -> ActorLoop:
+    """The actor loop of `config.mode`, with its env, learner handle and pacer."""
+    if own_process:
+        from mintime.runtime import configure_torch
+
+        configure_torch(config.threads)  # before any parallel op: worker threads inherit it
+    device = resolve_device(config.device)
+    env = make_env(config, token, seeds(config.seed)["env"])
+    spaces = (env.observation_space, env.action_space)
+    handle: LearnerHandle
+    if config.mode == "sync":
+        handle = LocalLearner(Learner(config, *spaces, device, checkpoints=run.checkpoints))
+    elif config.mode in ("async", "remote"):
+        from mintime.loops.learner_process import LearnerProcess
+
+        handle = LearnerProcess(config, *spaces, checkpoints=run.checkpoints)
+    elif config.mode == "remote-local":
+        from mintime.loops.remote_learner import RemoteLearner
+
+        handle = RemoteLearner(config, *spaces, token)
+    else:  # eval
+        handle = PolicyOnly(load_policy(config.policy), config.policy)
+    pacer = None
+    if config.mode != "sync" or config.realtime or config.action_repeat != 1:
+        # A robot task with realtime on paces its own command cycles: then only measure them.
+        clock = config.realtime and not getattr(env.unwrapped, "paces_itself", False)
+        pacer = Pacer(config.dt, clock, config.realtime_priority)
+    return ActorLoop(config, run, env, handle, pacer, quiet)
+
+
+def make_env(config: TrainConfig, token: str | None, seed: int) -> Any:
+    """The run's task; `--mode remote`: its GoalEnv on the env server, its formulation here."""
+    if config.mode == "remote":
+        from mintime.remote.env_server import make_remote
+
+        if not token:
+            raise UserError("--mode remote needs --token SECRET (or MINTIME_TOKEN)")
+        return make_remote(config, token, seed)
+    return mintime.make(config.env, formulation=config.formulation, seed=seed,
+                        **config.env_options())
+
+
+def load_policy(path: str | None) -> Any:
+    """`--policy`: a snapshot's policy (a UserError if there is no such file)."""
+    from mintime.evaluate import load_policy as load
+
+    if not path or not Path(path).is_file():
+        raise UserError(f"--policy {path}: no such snapshot file")
+    return load(Path(path))
+
+
+def check_task(config: TrainConfig) -> None:
+    """Raise UserError now if the run's task cannot be built (before any file is written)."""
+    import numpy as np
+    import torch
+
+    options = config.env_options()
+    if options.get("time_limit") == "auto":
+        options["time_limit"] = 1
+    if config.mode == "remote":  # the env is on the env server: check the names only
+        from mintime.envs.registry import split_options
+
+        split_options(config.env, config.formulation, options)
+        return
+    env = mintime.make(config.env, formulation=config.formulation, **options)
+    # The networks must fit the observations (a pixel encoder needs a large enough image).
+    Learner(config, env.observation_space, env.action_space, torch.device("cpu"),
+            buffer_size=min(config.buffer_size, 1000))
+    if config.curriculum:
+        curriculum = parse_curriculum(config.curriculum)
+        curriculum.apply(env, 0)  # a UserError if the env has no such goal parameter
+        curriculum.apply(env, curriculum.steps)
+    if config.mode == "eval":  # the policy must fit the task
+        policy = load_policy(config.policy)
+        obs_dim = int(np.prod(env.observation_space.shape or (0,)))
+        act_dim = int(np.prod(env.action_space.shape))
+        dims = (getattr(policy, "obs_dim", obs_dim), getattr(policy, "act_dim", act_dim))
+        if dims != (obs_dim, act_dim):
+            raise UserError(f"--policy {config.policy}: its (obs_dim, act_dim) {dims} do not "
+                            f"fit {config.env}'s {(obs_dim, act_dim)}")
+    env.close()
+
+
+def choose_time_limit(config: TrainConfig, run: RunDir) -> TrainConfig:
+    """--time-limit auto: the initial-policy target-hit diagnostic picks the time limit.
+
+    The diagnostic (Sec. 5) goes to `hits/` in the run directory; the chosen time limit and
+    the recommendation go into the config, so `config.yaml` repeats the run without it.
+    """
+    if config.formulation != "min-time" or config.time_limit != "auto":
+        return config
+    from mintime import hits
+
+    hit_seeds = list(range(config.seed, config.seed + config.hits_seeds))
+    result = hits.count_hits(config.env, config.hits_time_limits, hit_seeds,
+                             steps=config.hits_steps, reset_penalty=config.reset_penalty,
+                             policy="squashed", env_kwargs=config.env_kwargs)
+    recommendation = hits.recommend(result, threshold=config.hits_threshold)
+    hits.write_outputs(result, recommendation, run.path / "hits")
+    print(f"--time-limit auto: {recommendation.message}", file=sys.stderr)
+    config = config.replace(time_limit=recommendation.time_limit, auto_time_limit={
+        "time_limit": recommendation.time_limit,
+        "mean_hits": recommendation.mean_hits,
+        "threshold": recommendation.threshold,
+        "meets_threshold": recommendation.meets_threshold,
+        "seeds": hit_seeds, "steps": config.hits_steps, "policy": "squashed",
+        "details": "hits/hits.csv",
+    })
+    run.write_config(config)
+    return config
