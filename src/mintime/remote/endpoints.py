@@ -21,14 +21,15 @@ replay buffer from the robot's config first. At the end the robot calls `RobotEn
 its pings then say ``done``, and the learner's `LearnerEndpoint.robot_done` turns True once it
 holds every transition.
 
-Neither endpoint has threads: call ``poll`` regularly (the robot once per control cycle with
-``timeout=0``; it never blocks then). ZeroMQ reconnects TCP links by itself in the background.
+The two classes are the two ends of one protocol, so they share this module (longer than most,
+for that reason). Neither endpoint has threads: call ``poll`` regularly (the robot once per
+control cycle with ``timeout=0``; it never blocks then). ZeroMQ reconnects TCP links by
+itself in the background.
 """
 
 from __future__ import annotations
 
 import contextlib
-import logging
 import os
 import time
 from collections import deque
@@ -40,6 +41,7 @@ import zmq
 
 from mintime.errors import UserError
 from mintime.remote import wire
+from mintime.remote.sockets import MAX_FRAMES, count_rejection, recv_frames, socket_options
 from mintime.remote.wire import (
     ACK,
     DEFAULT_MAX_MESSAGE_BYTES,
@@ -50,8 +52,6 @@ from mintime.remote.wire import (
     MessageError,
     TransportError,
 )
-
-log = logging.getLogger("mintime.remote")
 
 #: At most this many transitions go in one message (resends are batched).
 MAX_BATCH = 256
@@ -76,47 +76,6 @@ class Policy:
 
     version: int
     arrays: dict[str, np.ndarray]
-
-
-def _socket_options(sock: zmq.Socket, max_message_bytes: int) -> None:
-    sock.setsockopt(zmq.LINGER, 0)  # closing never blocks; unsent data is resent anyway
-    # A single frame over the limit makes ZeroMQ drop that peer's connection (only that one).
-    sock.setsockopt(zmq.MAXMSGSIZE, max_message_bytes)
-    sock.setsockopt(zmq.RECONNECT_IVL, 100)
-    sock.setsockopt(zmq.RECONNECT_IVL_MAX, 1000)
-    # ZeroMQ-level heartbeats find a dead TCP link (a pulled cable) and let it reconnect.
-    sock.setsockopt(zmq.HEARTBEAT_IVL, 1000)
-    sock.setsockopt(zmq.HEARTBEAT_TIMEOUT, 5000)
-
-
-def _recv_frames(sock: zmq.Socket, max_frames: int) -> list[bytes] | None:
-    """One multipart message, or None (after discarding it) if it has more than ``max_frames``.
-
-    Read frame by frame so that a peer sending millions of tiny frames cannot make us build a
-    list of millions of objects.
-    """
-    frames = [sock.recv()]
-    too_many = False
-    while sock.getsockopt(zmq.RCVMORE):
-        frame = sock.recv()  # the rest of a message must be read even when it is dropped
-        too_many = too_many or len(frames) >= max_frames
-        if not too_many:
-            frames.append(frame)
-    return None if too_many else frames
-
-
-#: Frames in the largest valid message: mac, header and the arrays (+1 routing frame).
-_MAX_FRAMES = 2 + wire.MAX_ARRAYS + 1
-
-
-def _count_rejection(counts: dict[bytes, int], peer: bytes, error: MessageError) -> None:
-    """Log a rejected message: the 1st, 10th, 100th, ... per peer, so a flood cannot flood logs."""
-    if len(counts) > 10_000:
-        counts.clear()  # many distinct bad peers: forget old ones rather than grow without bound
-    n = counts.get(peer, 0) + 1
-    counts[peer] = n
-    if n == 10 ** (len(str(n)) - 1):
-        log.warning("rejected message %d from peer %s: %s", n, peer.hex() or "?", error)
 
 
 class LearnerEndpoint:
@@ -168,7 +127,7 @@ class LearnerEndpoint:
         """Batches dropped because an earlier transition was missing (the robot goes back)."""
         self._context = zmq.Context.instance()
         self._socket = self._context.socket(zmq.ROUTER)
-        _socket_options(self._socket, max_message_bytes)
+        socket_options(self._socket, max_message_bytes)
         self._socket.setsockopt(zmq.ROUTER_MANDATORY, 0)  # a vanished peer's replies are dropped
         # ZeroMQ closes sockets in the background, so a port this process (or a killed learner)
         # just released can take a moment to come free: retry "address in use" for a second.
@@ -239,11 +198,11 @@ class LearnerEndpoint:
                 if batches or time.monotonic() >= deadline:
                     break
                 continue
-            frames = _recv_frames(self._socket, _MAX_FRAMES)
+            frames = recv_frames(self._socket, MAX_FRAMES)
             peer, body = (frames[0], frames[1:]) if frames else (b"", [])
             try:
                 if frames is None:
-                    raise MessageError(f"more than {_MAX_FRAMES} frames")
+                    raise MessageError(f"more than {MAX_FRAMES} frames")
                 message = wire.decode(self._key, body, self._max,
                                       frozenset([HELLO, TRANSITIONS, PING]))
                 self._check_stream(message.meta.get("stream"))
@@ -256,7 +215,7 @@ class LearnerEndpoint:
                 if message.type != TRANSITIONS and message.meta.get("done") is True:
                     self._robot_total = message.seq  # (its pings' seq: transitions sent)
             except MessageError as e:
-                _count_rejection(self._rejections, peer, e)
+                count_rejection(self._rejections, peer, e)
                 continue
             self._peers[peer] = time.monotonic()
             version = message.meta.get("policy_version", -1)
@@ -418,7 +377,7 @@ class RobotEndpoint:
 
     def _open(self) -> zmq.Socket:
         sock = self._context.socket(zmq.DEALER)
-        _socket_options(sock, self._max)
+        socket_options(sock, self._max)
         sock.setsockopt(zmq.IMMEDIATE, 1)  # queue only on a live connection; else keep pending
         sock.setsockopt(zmq.SNDHWM, 2 * self._window // MAX_BATCH + 16)
         try:
@@ -530,13 +489,13 @@ class RobotEndpoint:
             if not self._socket.poll(wait_ms, zmq.POLLIN):
                 break
             wait_ms = 0
-            frames = _recv_frames(self._socket, _MAX_FRAMES)
+            frames = recv_frames(self._socket, MAX_FRAMES)
             try:
                 if frames is None:
-                    raise MessageError(f"more than {_MAX_FRAMES} frames")
+                    raise MessageError(f"more than {MAX_FRAMES} frames")
                 message = wire.decode(self._key, frames, self._max, frozenset([ACK, POLICY]))
             except MessageError as e:
-                _count_rejection(self._rejections, b"learner", e)
+                count_rejection(self._rejections, b"learner", e)
                 continue
             self._last_heard = time.monotonic()
             if message.type == ACK:
@@ -568,7 +527,7 @@ class RobotEndpoint:
         received = message.seq
         persisted, incarnation = message.meta.get("persisted"), message.meta.get("incarnation")
         if type(persisted) is not int or not isinstance(incarnation, str) or persisted > received:
-            _count_rejection(self._rejections, b"learner", MessageError("bad ack"))
+            count_rejection(self._rejections, b"learner", MessageError("bad ack"))
             return
         if received > self._next_seq:
             raise TransportError(

@@ -37,7 +37,7 @@ import zmq
 from mintime.envs.base import GoalEnv
 from mintime.errors import UserError
 from mintime.remote import wire
-from mintime.remote.endpoints import _count_rejection, _recv_frames, _socket_options
+from mintime.remote.sockets import count_rejection, recv_frames, socket_options
 from mintime.remote.spaces import from_json_bytes, json_bytes, space_from_dict, space_to_dict
 from mintime.remote.wire import CALL, REPLY, MessageError, TransportError, token_from
 
@@ -85,7 +85,7 @@ class EnvServer:
         self.requests = 0
         self._stop: int | None = None
         self._socket = zmq.Context.instance().socket(zmq.ROUTER)
-        _socket_options(self._socket, wire.DEFAULT_MAX_MESSAGE_BYTES)
+        socket_options(self._socket, wire.DEFAULT_MAX_MESSAGE_BYTES)
         try:
             self._socket.bind(listen)
         except zmq.ZMQError as e:
@@ -101,7 +101,7 @@ class EnvServer:
         try:
             while self._stop is None:
                 if self._socket.poll(100, zmq.POLLIN):
-                    self._handle(_recv_frames(self._socket, _MAX_FRAMES))
+                    self._handle(recv_frames(self._socket, _MAX_FRAMES))
         finally:
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
@@ -121,7 +121,7 @@ class EnvServer:
             if not isinstance(client, str) or method not in METHODS:
                 raise MessageError(f"a call names a client and one of {', '.join(METHODS)}")
         except MessageError as e:
-            _count_rejection(self._rejections, peer, e)
+            count_rejection(self._rejections, peer, e)
             return
         if self._last is not None and self._last[:2] == (client, message.seq):
             self._reply(peer, self._last[2])  # a resent request: the same answer, no new step
@@ -206,7 +206,7 @@ class RemoteGoalEnv(GoalEnv):
         if self._socket is not None:
             self._socket.close()
         self._socket = zmq.Context.instance().socket(zmq.DEALER)
-        _socket_options(self._socket, wire.DEFAULT_MAX_MESSAGE_BYTES)
+        socket_options(self._socket, wire.DEFAULT_MAX_MESSAGE_BYTES)
         try:
             self._socket.connect(self._address)
         except zmq.ZMQError as e:
