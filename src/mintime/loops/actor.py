@@ -100,11 +100,13 @@ class ActorLoop:
             try:
                 return self._train(resume_state, resuming)
             finally:
-                self.env.close()
                 if self.pacer is not None:
                     self.pacer.end()
         finally:
-            self.learner.close()
+            try:
+                self.env.close()
+            finally:
+                self.learner.close()
 
     def _train(self, resume_state: dict[str, Any] | None, resuming: bool) -> int:
         from mintime.robots.device import RobotSafetyStop
