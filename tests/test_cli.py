@@ -52,12 +52,12 @@ def test_a_bug_propagates_instead_of_exit_2(monkeypatch, error):
 
 
 def test_a_bug_deep_in_training_propagates(monkeypatch, tmp_path):
-    import mintime.loop
+    import mintime.training
 
     def broken(config):
         raise ValueError("shape mismatch deep in SAC")
 
-    monkeypatch.setattr(mintime.loop, "check_task", broken)
+    monkeypatch.setattr(mintime.training, "check_task", broken)
     with pytest.raises(ValueError, match="shape mismatch"):
         main(["train", "--env", "dot-reacher-easy", "--run-dir", str(tmp_path / "r")])
 
@@ -131,11 +131,11 @@ def test_main_sets_headless_mujoco_unless_the_caller_chose(monkeypatch, capsys):
 
 
 def test_train_sets_torch_threads_where_the_command_starts(monkeypatch, tmp_path):
-    import mintime.loop
+    import mintime.training
 
     calls = []
     monkeypatch.setattr(mintime.cli, "configure_torch", lambda threads: calls.append(threads))
-    monkeypatch.setattr(mintime.loop, "train", lambda config, run_dir, **kw: 0)
+    monkeypatch.setattr(mintime.training, "train", lambda config, run_dir, **kw: 0)
     assert main(["train", "--env", "dot-reacher-easy", "--threads", "3",
                  "--run-dir", str(tmp_path / "r")]) == 0
     assert calls == [3]

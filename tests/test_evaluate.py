@@ -231,7 +231,7 @@ def test_eval_every_writes_eval_csv_and_leaves_training_unchanged(tmp_path):
 
 def test_evaluate_all_snapshots_formulation_on_a_run_without_eval(tmp_path, capsys):
     from mintime.evaluate import cross_evaluate, load_policy, run_limits
-    from mintime.loop import seeds
+    from mintime.learner import seeds
 
     run = tmp_path / "run"
     assert main(["train", *TINY, "--run-dir", str(run)]) == 0

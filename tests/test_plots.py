@@ -432,7 +432,7 @@ def test_out_may_not_overwrite_an_input(sweep, tmp_path):
 
 
 def test_plot_y_columns_are_episode_columns():
-    from mintime.loop import EPISODE_COLUMNS
+    from mintime.loops.actor import EPISODE_COLUMNS
 
     assert set(plots.EPISODE_Y) <= set(EPISODE_COLUMNS)
     assert plots.EVAL_Y == ("eval-guiding", "eval-contact", "eval-min-time")

@@ -23,8 +23,9 @@ import mintime
 from mintime.cli import main
 from mintime.config import TrainConfig
 from mintime.envs.registry import ROBOT_ENV_IDS
-from mintime.loop import SAFETY_STOP_STATUS, train
+from mintime.loops.actor import SAFETY_STOP_STATUS
 from mintime.rundir import RunDir
+from mintime.training import train
 
 SMALL = ["--hidden", "16,16", "--batch-size", "8", "--warmup", "40", "--threads", "1",
          "--quiet"]

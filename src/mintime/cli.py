@@ -78,8 +78,8 @@ def _train_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _train_command(args: argparse.Namespace) -> int:
     from mintime.config import TrainConfig, flag_values, load_config
-    from mintime.loop import check_task, resume, train
     from mintime.rundir import RunDir
+    from mintime.training import check_task, resume, train
 
     flags = flag_values(args)
     token = args.token or os.environ.get("MINTIME_TOKEN") or None
@@ -172,7 +172,8 @@ def _no_arguments(parser: argparse.ArgumentParser) -> None:
 def _commands() -> list[Command]:
     """(name and help, argument builder, handler) of each sub-command."""
     from mintime import evaluate, hits, plots, reproduce, sweep
-    from mintime.remote import env_server, learner
+    from mintime.loops import learner_server as learner
+    from mintime.remote import env_server
 
     commands: list[Command] = [
         ("envs: list environments, formulations and options", _no_arguments, _envs_command),

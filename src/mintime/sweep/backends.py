@@ -165,7 +165,7 @@ class RayBackend:
 
     def stop(self, force: bool) -> None:
         # force=False raises KeyboardInterrupt in the task through its SIGINT handler: the
-        # Trainer checkpoints and returns. force=True kills the worker.
+        # training loop checkpoints and returns. force=True kills the worker.
         for ref in self._running:
             self._ray.cancel(ref, force=force)
 

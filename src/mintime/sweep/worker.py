@@ -30,7 +30,7 @@ if TYPE_CHECKING:
 def trainer() -> ModuleType:
     """Where the sweep's runs are trained: the module with `train`, `resume` and `check_task`
     (imported when first used, so that importing the sweep imports no trainer)."""
-    from mintime import loop as module
+    from mintime import training as module
 
     return module
 
@@ -72,7 +72,7 @@ def run_one(task: dict[str, Any]) -> dict[str, Any]:
 
     `task`: {"name", "run_dir", "log", "config" (a TrainConfig dict)}. Returns {"status",
     "error", "traceback"}. Output goes to the log file. SIGINT / SIGTERM stop the run: inside
-    the training loop the Trainer checkpoints and returns; before or after it, `_Stopped`.
+    the training loop the actor loop checkpoints and returns; before or after it, `_Stopped`.
     """
     with _output_to(Path(task["log"])), _stop_on_signals():
         print(f"=== {time.strftime('%Y-%m-%d %H:%M:%S')} {task['name']} on "
@@ -118,7 +118,7 @@ def _train_or_resume(task: dict[str, Any]) -> str:
         print(f"starting {path}", flush=True)
         trainer().train(config, path, quiet=True)
         finished = "done"
-    # The Trainer returns 0 without summary.json when a signal stopped it (checkpointed).
+    # The training loop returns 0 without summary.json when a signal stopped it (checkpointed).
     return finished if (path / "summary.json").is_file() else "interrupted"
 
 
@@ -151,7 +151,7 @@ def _output_to(log: Path) -> Iterator[None]:
 
 @contextlib.contextmanager
 def _stop_on_signals() -> Iterator[None]:
-    """SIGINT / SIGTERM raise `_Stopped` (once) outside the Trainer's loop, which installs its
+    """SIGINT / SIGTERM raise `_Stopped` (once) outside the training loop, which installs its
     own handlers (checkpoint, then return) while it runs."""
     def stop(signum: int) -> None:
         for sig in STOP_SIGNALS:
