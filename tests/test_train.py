@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from mintime.agents.configs import SACConfig
 from mintime.cli import main
 from mintime.config import TrainConfig, load_config
 from mintime.loops.actor import EPISODE_COLUMNS
@@ -69,7 +70,8 @@ def test_every_issue_flag_exists_and_lr_sets_all_three(tmp_path):
 
 
 def test_config_round_trips_through_yaml_and_flags_override_it(tmp_path):
-    config = TrainConfig(env="dot-reacher-hard", hidden=(64, 32), env_kwargs={"a": [1, 2]})
+    config = TrainConfig(env="dot-reacher-hard", sac=SACConfig(hidden=(64, 32)),
+                         env_kwargs={"a": [1, 2]})
     path = tmp_path / "c.yaml"
     from mintime.config import dump_config
 
