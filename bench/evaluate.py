@@ -32,9 +32,9 @@ warnings.filterwarnings("ignore")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from mintime.agents.sac import SAC, SACConfig  # noqa: E402
-from mintime.envs.batched import EnvList, make_batch  # noqa: E402
-from mintime.envs.registry import get_spec  # noqa: E402
+from mintime.envs.batched import EnvList  # noqa: E402
 from mintime.evaluate import episode_seeds, evaluation_env_options, fixed_length_rollout  # noqa: E402
+from mintime.registry import get_spec, make_batch  # noqa: E402
 
 
 def run(kind: str, env_id: str, policy: SAC, episodes: int, steps: int, threads: int

@@ -12,8 +12,8 @@ from gymnasium.utils.env_checker import check_env
 
 import mintime
 from mintime.envs.dm_control_tasks import BallInCupEnv, ReacherEnv
-from mintime.envs.registry import ROBOT_ENV_IDS
 from mintime.errors import UserError
+from mintime.registry import ROBOT_ENV_IDS
 
 # The pixel tasks (Dict observations, rendering) have their own tests in tests/test_visual.py.
 PIXEL_ENV_IDS = ("visual-reacher-easy", "visual-reacher-hard", "visual-ball-in-cup",

@@ -104,8 +104,8 @@ def test_evaluate_missing_run_exit_2(tmp_path, capsys):
 def test_mujoco_batch_follows_each_env_bit_for_bit(env_id, options):
     # Lane i of the batched physics is the env built with seed i: the same resets (new goal
     # and goal-keeping), observations, goal tests and distances, exactly.
-    from mintime.envs.batched import EnvList, MuJoCoBatch, make_batch
-    from mintime.envs.registry import get_spec
+    from mintime.envs.batched import EnvList, MuJoCoBatch
+    from mintime.registry import get_spec, make_batch
 
     seeds = [3, 7, 11, 5]
     batch = make_batch(env_id, options, seeds, threads=2)
@@ -137,8 +137,8 @@ class RandomInit:
 def test_minimum_time_rollout_matches_the_formulation():
     # Per lane: the return, env steps and timeouts the MinimumTime wrapper gives for the
     # same policy on the env with the lane's seed, cut at the same cap.
-    from mintime.envs.batched import make_batch
     from mintime.evaluate import minimum_time_rollout
+    from mintime.registry import make_batch
 
     seeds = [1, 2, 3, 4, 5, 6]
     time_limit, penalty, cap = 7, 3, 60

@@ -8,6 +8,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_ci_runs_the_readme_test_command_verbatim():
     command = (ROOT / ".ci" / "run").read_text().strip().splitlines()[-1]
     assert "pytest" in command
+    assert "lint-imports" in command  # the layers contract of pyproject.toml
     readme_lines = (ROOT / "README.md").read_text().splitlines()
     assert command in readme_lines
 

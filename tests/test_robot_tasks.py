@@ -22,8 +22,8 @@ from gymnasium.utils.env_checker import check_env
 import mintime
 from mintime.cli import main
 from mintime.config import TrainConfig
-from mintime.envs.registry import ROBOT_ENV_IDS
 from mintime.loops.actor import SAFETY_STOP_STATUS
+from mintime.registry import ROBOT_ENV_IDS
 from mintime.rundir import RunDir
 from mintime.training import train
 

@@ -6,8 +6,8 @@
 See `mintime.envs` for the tasks and `mintime.formulations` for Table 1 of the paper.
 """
 
-from mintime.envs.registry import ENVS, make, register_with_gymnasium
 from mintime.formulations import ContactReward, GuidingReward, MinimumTime
+from mintime.registry import ENVS, make, register_with_gymnasium
 
 __version__ = "0.1.0"
 

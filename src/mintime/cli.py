@@ -32,8 +32,8 @@ USER_PATH_ERRORS = (FileNotFoundError, IsADirectoryError, NotADirectoryError, Pe
 
 
 def _envs_command(args: argparse.Namespace) -> int:
-    from mintime.envs.registry import ENVS
     from mintime.formulations import FORMULATIONS
+    from mintime.registry import ENVS
 
     print("Environments (mintime.make(ID, formulation=..., **options)):")
     width = max(len(spec.id) for spec in ENVS.values())

@@ -212,7 +212,7 @@ class TrainConfig:
         if not isinstance(self.sac, SACConfig):
             raise TypeError(f"sac must be a SACConfig, got {type(self.sac).__name__}")
         if self.time_limit is None or self.episode_length is None:
-            from mintime.envs.registry import formulation_defaults
+            from mintime.registry import formulation_defaults
 
             defaults = {**formulation_defaults(self.env, "min-time"),
                         **formulation_defaults(self.env, "guiding")}

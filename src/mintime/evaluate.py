@@ -80,7 +80,7 @@ def fixed_length_rollout(policy: Policy, batch: Any, steps: int) -> tuple[np.nda
 def goal_flags(policy: Policy, env_id: str, env_options: dict[str, Any], episodes: int,
                episode_steps: int, seed: int = 0, threads: int = 1) -> np.ndarray:
     """Run `episodes` fixed-length episodes side by side; the goal test at every step."""
-    from mintime.envs.batched import make_batch
+    from mintime.registry import make_batch
 
     batch = make_batch(env_id, env_options, episode_seeds(seed, episodes), threads)
     try:
@@ -154,7 +154,7 @@ class Score:
 def scoring_options(env_id: str, formulation: str, run_env_kwargs: dict[str, Any]
                     ) -> dict[str, Any]:
     """The env options of `formulation`'s task: its defaults, then the run's env options."""
-    from mintime.envs.registry import get_spec
+    from mintime.registry import get_spec
 
     options = {**get_spec(env_id).defaults_for(formulation), **run_env_kwargs}
     options.pop("render_mode", None)
@@ -168,8 +168,8 @@ def cross_evaluate(policy: Policy, env_id: str, env_kwargs: dict[str, Any], epis
     """Score the deterministic policy on each formulation of the task, over the same
     `episodes` episode seeds. Guiding and contact share a rollout when their env options
     agree (their rewards are functions of the same goal test and distance)."""
-    from mintime.envs.batched import make_batch
     from mintime.formulations import FORMULATIONS
+    from mintime.registry import make_batch
 
     seeds = episode_seeds(seed, episodes)
     scores: dict[str, Score] = {}

@@ -111,7 +111,7 @@ def eval_every(steps: int) -> int:
 
 def _velocity_free(env: str) -> dict[str, Any]:
     """Sec. 5's goal: no velocity condition (reacher); ball-in-cup has none to drop."""
-    from mintime.envs.registry import get_spec
+    from mintime.registry import get_spec
 
     return {"velocity_tolerance": None} if "velocity_tolerance" in get_spec(env).options else {}
 

@@ -24,7 +24,6 @@ import sys
 from pathlib import Path
 from typing import Any
 
-import mintime
 from mintime.config import TrainConfig
 from mintime.curriculum import parse_curriculum
 from mintime.errors import UserError
@@ -32,6 +31,7 @@ from mintime.learner import Learner, resolve_device, seeds
 from mintime.loops.actor import ActorLoop
 from mintime.loops.handles import LearnerHandle, LocalLearner, PolicyOnly
 from mintime.realtime import Pacer
+from mintime.registry import make
 from mintime.rundir import RunDir
 
 
@@ -101,7 +101,7 @@ def make_env(config: TrainConfig, token: str | None, seed: int) -> Any:
         if not token:
             raise UserError("--mode remote needs --token SECRET (or MINTIME_TOKEN)")
         return make_remote(config, token, seed)
-    return mintime.make(config.env, formulation=config.formulation, seed=seed,
+    return make(config.env, formulation=config.formulation, seed=seed,
                         **config.env_options())
 
 
@@ -123,11 +123,11 @@ def check_task(config: TrainConfig) -> None:
     if options.get("time_limit") == "auto":
         options["time_limit"] = 1
     if config.mode == "remote":  # the env is on the env server: check the names only
-        from mintime.envs.registry import split_options
+        from mintime.registry import split_options
 
         split_options(config.env, config.formulation, options)
         return
-    env = mintime.make(config.env, formulation=config.formulation, **options)
+    env = make(config.env, formulation=config.formulation, **options)
     # The networks must fit the observations (a pixel encoder needs a large enough image).
     Learner(config, env.observation_space, env.action_space, torch.device("cpu"),
             buffer_size=min(config.buffer_size, 1000))

@@ -1,4 +1,5 @@
-"""Goal-reaching environments (GoalEnvs) and the catalogue that builds them.
+"""Goal-reaching environments (GoalEnvs): physics and the goal test, nothing else. The
+catalogue that builds them by name, under a formulation, is `mintime.registry`.
 
 Importing this package changes nothing in the process: MuJoCo's GL backend (MUJOCO_GL, read
 when mujoco is first imported) is the caller's choice; the `mintime` CLI makes it EGL on a
@@ -6,6 +7,5 @@ Linux machine without a display, a script sets it before it imports mintime.
 """
 
 from mintime.envs.base import GoalEnv
-from mintime.envs.registry import ENVS, EnvSpec, get_spec, make
 
-__all__ = ["ENVS", "EnvSpec", "GoalEnv", "get_spec", "make"]
+__all__ = ["GoalEnv"]

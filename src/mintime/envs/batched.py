@@ -1,6 +1,6 @@
 """The batched MuJoCo engine: many lanes of one task stepped at once, each lane exactly its env.
 
-Lane i of a batch is the env `mintime.envs.registry` builds with ``seed=seeds[i]``: its resets
+Lane i of a batch is the env `mintime.registry` builds with ``seed=seeds[i]``: its resets
 draw what that env's resets draw, and its steps follow the same physics, bit for bit.
 
 - `MuJoCoSims` runs simulations of one MuJoCo task on MuJoCo's native thread pool
@@ -242,15 +242,3 @@ class MuJoCoBatch:
 
     def close(self) -> None:
         self.env.close()
-
-
-def make_batch(env_id: str, options: dict[str, Any], seeds: Sequence[int],
-               threads: int = 1) -> EnvList | MuJoCoBatch:
-    """Lanes of `env_id` built with `options`, lane i seeded with `seeds[i]`."""
-    from mintime.envs.registry import get_spec
-
-    spec = get_spec(env_id)
-    first = spec.factory(seed=int(seeds[0]), **options)
-    if callable(getattr(first, "batch_physics", None)):
-        return MuJoCoBatch(first, seeds, threads)
-    return EnvList([first] + [spec.factory(seed=int(s), **options) for s in seeds[1:]])

@@ -49,7 +49,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def command(args: argparse.Namespace) -> int:
     """`mintime hits`: count, print the table and the recommendation, write the outputs."""
     from mintime.config import parse_env_kwargs
-    from mintime.envs.registry import get_spec
+    from mintime.registry import get_spec
 
     if not args.env:
         raise UserError("--env is required (see `mintime envs`)")

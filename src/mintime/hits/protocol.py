@@ -190,13 +190,13 @@ def count_hits(
 
     Raises `UserError` for bad input.
     """
-    import mintime
+    from mintime.registry import make
 
     time_limits, seed_list = _check_grid(time_limits, seeds, steps, reset_penalty, policy)
     threads = _threads(threads)
     env_kwargs = dict(env_kwargs or {})
     start = time.perf_counter()
-    env = mintime.make(env_id, formulation="min-time", time_limit=time_limits[0],
+    env = make(env_id, formulation="min-time", time_limit=time_limits[0],
                        reset_penalty=reset_penalty, **env_kwargs).unwrapped  # checks options
     has_fast = has_fast_path(env)
     if fast and not has_fast:
@@ -264,9 +264,9 @@ def count_one(
     env_kwargs: dict[str, Any] | None = None,
 ) -> tuple[int, int, int]:
     """(target_hits, timeouts, env_steps) of one run through the Gymnasium env: the reference."""
-    import mintime
+    from mintime.registry import make
 
-    env = mintime.make(env_id, formulation="min-time", time_limit=time_limit,
+    env = make(env_id, formulation="min-time", time_limit=time_limit,
                        reset_penalty=reset_penalty, seed=seed, **(env_kwargs or {}))
     space = env.action_space
     actions = ActionStream(policy, seed, space.low, space.high)

@@ -141,7 +141,7 @@ class EnvServer:
     def _call(self, client: str, method: str, message: wire.Message
               ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         if method == "make":
-            from mintime.envs.registry import make_goal_env
+            from mintime.registry import make_goal_env
 
             request = from_json_bytes(message.arrays.get("request", np.zeros(0, np.uint8)))
             if self.env is not None:
@@ -281,7 +281,7 @@ class RemoteGoalEnv(GoalEnv):
 
 def make_remote(config: Any, token: str, seed: int) -> Any:
     """The run's task with its GoalEnv on the env server and its formulation here."""
-    from mintime.envs.registry import get_formulation, split_options
+    from mintime.registry import get_formulation, split_options
 
     env_options, formulation_options = split_options(config.env, config.formulation,
                                                      config.env_options())

@@ -14,15 +14,18 @@ from __future__ import annotations
 import difflib
 import functools
 import importlib
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 
 from mintime.envs.base import GoalEnv
 from mintime.errors import UserError
 from mintime.formulations import FORMULATIONS, Formulation
+
+if TYPE_CHECKING:
+    from mintime.envs.batched import EnvList, MuJoCoBatch
 
 
 @dataclass(frozen=True)
@@ -315,3 +318,16 @@ def register_with_gymnasium() -> None:
 
 def _gym_entry_point(env_id: str, **kwargs: Any) -> Formulation:
     return make(env_id, **kwargs)
+
+
+def make_batch(env_id: str, options: dict[str, Any], seeds: Sequence[int],
+               threads: int = 1) -> EnvList | MuJoCoBatch:
+    """Lanes of `env_id` built with `options`, lane i seeded with `seeds[i]` (the batched
+    MuJoCo engine where the env offers `batch_physics()`, else one env per lane)."""
+    from mintime.envs.batched import EnvList, MuJoCoBatch
+
+    spec = get_spec(env_id)
+    first = spec.factory(seed=int(seeds[0]), **options)
+    if callable(getattr(first, "batch_physics", None)):
+        return MuJoCoBatch(first, seeds, threads)
+    return EnvList([first] + [spec.factory(seed=int(s), **options) for s in seeds[1:]])
