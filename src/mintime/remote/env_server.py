@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-import signal
 import sys
 import time
 import traceback
@@ -40,6 +39,7 @@ from mintime.remote import wire
 from mintime.remote.sockets import count_rejection, recv_frames, socket_options
 from mintime.remote.spaces import from_json_bytes, json_bytes, space_from_dict, space_to_dict
 from mintime.remote.wire import CALL, REPLY, MessageError, TransportError, token_from
+from mintime.runtime import one_line, stop_signals
 
 RESEND_AFTER = 1.0
 CALL_TIMEOUT = 10.0
@@ -94,17 +94,14 @@ class EnvServer:
         self.address = self._socket.getsockopt_string(zmq.LAST_ENDPOINT)
 
     def serve(self) -> int:
-        previous = {sig: signal.signal(sig, self._on_signal)
-                    for sig in (signal.SIGINT, signal.SIGTERM)}
         if not self.quiet:
             print(f"env-server: listening on {self.address}", file=sys.stderr, flush=True)
         try:
-            while self._stop is None:
-                if self._socket.poll(100, zmq.POLLIN):
-                    self._handle(recv_frames(self._socket, _MAX_FRAMES))
+            with stop_signals(self._on_signal):
+                while self._stop is None:
+                    if self._socket.poll(100, zmq.POLLIN):
+                        self._handle(recv_frames(self._socket, _MAX_FRAMES))
         finally:
-            for sig, handler in previous.items():
-                signal.signal(sig, handler)
             if self.env is not None:
                 self.env.close()
             self._socket.close()
@@ -132,7 +129,7 @@ class EnvServer:
             arrays, meta = {}, {"error": str(error)[:2000]}
         except Exception as error:  # the env failed: tell the client, keep serving
             traceback.print_exc(file=sys.stderr)
-            arrays, meta = {}, {"error": f"{type(error).__name__}: {error}"[:2000]}
+            arrays, meta = {}, {"error": one_line(error, with_type=True)[:2000]}
         frames = wire.encode(self._key, REPLY, message.seq, arrays, meta)
         self._last = (client, message.seq, frames)
         self.requests += 1
@@ -175,8 +172,7 @@ class EnvServer:
         with contextlib.suppress(zmq.Again):
             self._socket.send_multipart([peer, *frames], zmq.NOBLOCK)
 
-    def _on_signal(self, signum: int, frame: Any) -> None:
-        del frame
+    def _on_signal(self, signum: int) -> None:
         self._stop = signum
 
 
