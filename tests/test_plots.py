@@ -15,6 +15,7 @@ from mintime.cli import main
 from mintime.config import TrainConfig, dump_config
 from mintime.errors import UserError
 from mintime.evaluate import EVAL_COLUMNS, SCORED_FORMULATIONS
+from mintime.plots import outputs as plot_outputs
 from mintime.stats import bootstrap_ci
 
 EPISODE_HEADER = "step,env_steps,episode,return,length,timeouts,wall_time,steps_to_goal," \
@@ -332,8 +333,8 @@ def test_hits_histogram_from_hits_outputs(tmp_path: Path):
     assert (rows[0]["ci_low"], rows[0]["ci_high"]) == pytest.approx((float(low), float(high)))
     assert rows[1]["ci_low"] == rows[1]["ci_high"] == 4.0  # all seeds alike
     assert len(read_plot_csv(out.with_suffix(".csv"))) == 4
-    assert plots._hits_label([easy, hard]) == "target hits per 20,000 steps"
-    assert plots._hits_label(found) == "target hits"  # the copy has no hits.json
+    assert plots.hits_label([easy, hard]) == "target hits per 20,000 steps"
+    assert plots.hits_label(found) == "target hits"  # the copy has no hits.json
 
     copy.write_text(easy.read_text().replace("reacher-easy,5,0,1,", "reacher-easy,5,0,7,"))
     with pytest.raises(UserError, match="disagree"):
@@ -466,14 +467,14 @@ assert matplotlib.rcParams._get_backend_or_none() == backend, "the backend was c
 
 def test_legend_says_n_and_the_interval(sweep, tmp_path, monkeypatch):
     legends = []
-    render = plots._render
+    render = plot_outputs.render
 
     def capture(fig, out):
         legends.extend(t.get_text() for ax in fig.axes if ax.get_legend()
                        for t in ax.get_legend().get_texts())
         return render(fig, out)
 
-    monkeypatch.setattr(plots, "_render", capture)
+    monkeypatch.setattr(plot_outputs, "render", capture)
     plots.curves([sweep], "return", "formulation", tmp_path / "c.png")
     assert legends == ["guiding: n=1, mean only (no CI)",
                        "min-time: n=2, mean, 95% bootstrap CI (BCa)"]
