@@ -1,0 +1,223 @@
+"""The three studies, each a function from `Settings` to the report's sections, and `reproduce`,
+which runs one and writes `OUT/report.md`."""
+
+from __future__ import annotations
+
+import sys
+import time
+
+from mintime.reproduce.report import (
+    Section,
+    ci,
+    draw,
+    duration,
+    final_point_table,
+    hits_vs_return,
+    interval,
+    last_points,
+    percent,
+    ratio_line,
+    report_text,
+    training_time,
+)
+from mintime.reproduce.running import by_field, final_evaluation, sweep_task
+from mintime.reproduce.settings import (
+    BUDGETS,
+    EVAL_EPISODES,
+    FORMULATION_ENVS,
+    FORMULATIONS,
+    HIT_ENVS,
+    TIMEOUT_ENVS,
+    TIMEOUT_TIME_LIMITS,
+    TIMEOUT_WARMUP,
+    Settings,
+    eval_every,
+    scaled,
+    velocity_free,
+)
+
+
+def formulations_study(settings: Settings) -> list[Section]:
+    """Sec. 4: the three formulations trained on each task, their learning curves, the final
+    policies' steps to goal and on goal, and the cross-formulation curves."""
+    from mintime import plots
+
+    envs = settings.envs or FORMULATION_ENVS
+    figures = settings.out / "figures"
+    sections, all_runs, failures = [], [], []
+    sizes = ["| task | steps per run | runs (formulations x seeds) | cross-formulation "
+             "evaluation | training time, summed over runs | this invocation |",
+             "|---|---|---|---|---|---|"]
+    for env in envs:
+        start = time.perf_counter()
+        steps = scaled(BUDGETS[env], settings.scale)
+        every = eval_every(steps)
+        base = {"steps": steps, "eval_every": every, "eval_episodes": EVAL_EPISODES,
+                "save_every": max(every, steps // 4), "checkpoint_every": min(10_000, every)}
+        runs, failed = sweep_task(settings, env, base, {"formulation": list(FORMULATIONS),
+                                                        "seed": list(range(settings.seeds))})
+        failed += final_evaluation(settings, runs)
+        all_runs += runs
+        failures += failed
+        sizes.append(f"| {env} | {steps:,} | {len(FORMULATIONS)} x {settings.seeds} | "
+                     f"every {every:,} steps, {EVAL_EPISODES} episodes per formulation | "
+                     f"{duration(training_time(runs))} | "
+                     f"{duration(time.perf_counter() - start)} |")
+    if not all_runs:
+        return [Section("Formulations (Sec. 4)", ["No run finished."], failures)]
+
+    lines = ["### Learning curves", ""]
+    for formulation, runs in by_field(all_runs, "formulation").items():
+        name = f"learning-{formulation}.png"
+        rows = draw(lines, name, plots.curves, runs, "return", "env", figures / name,
+                     title=f"{formulation} formulation: return per task episode")
+        lines += final_point_table(rows, "task", f"{formulation}: return at the last step")
+    sections.append(Section("Formulations (Sec. 4): learning", [*sizes, "", *lines], []))
+
+    lines = [f"Each run's final policy, deterministic, on {settings.final_episodes} episodes of "
+             f"{settings.final_steps:,} steps that do not end at the goal (the in-target test, "
+             "no velocity condition, for every formulation). Per-run means, then the mean "
+             "across runs with a 95% bootstrap CI. The paper: minimum-time policies reach the "
+             "goal ~3x faster than guiding ones on Reacher-Easy and ~2x on Reacher-Hard, and "
+             "stay on it over 500 steps longer.", "",
+             "| task | formulation | runs | steps to goal | never reached | steps on goal |",
+             "|---|---|---|---|---|---|"]
+    ratios, pictures = [], []
+    for env, runs in by_field(all_runs, "env").items():
+        name = f"steps-to-goal-{env}.png"
+        rows = draw(pictures, name, plots.evaluation_bars, runs, "formulation",
+                     figures / name, title=f"{env}: final policies")
+        cell = {(r["group"], r["x"]): r for r in rows}
+        for formulation in FORMULATIONS:
+            if (formulation, "steps_on_goal") not in cell:
+                continue
+            to_goal, on_goal = cell[(formulation, "steps_to_goal")], cell[(formulation,
+                                                                          "steps_on_goal")]
+            never = cell[(formulation, "never_reached_fraction")]
+            lines.append(f"| {env} | {formulation} | {on_goal['n']} | {ci(to_goal)} | "
+                         f"{percent(never['mean'])} | {ci(on_goal)} |")
+        ratios.append(ratio_line(env, cell))
+    lines += ["", *ratios, "", *pictures]
+    sections.append(Section("Formulations (Sec. 4): final learned behaviour", lines, []))
+
+    lines = ["Every policy scored during training on each formulation's task: guiding and "
+             "contact returns over 1000 steps, minimum-time returns with the run's time limit "
+             "and reset penalty (else 1000 and 20), episodes cut at 5,000 steps. Mean return at "
+             "the last evaluation, across runs (95% bootstrap CI).", "",
+             "| task | scored on | " + " | ".join(f"trained {f}" for f in FORMULATIONS) + " |",
+             "|---|---|" + "---|" * len(FORMULATIONS)]
+    notes: list[str] = []
+    for env, runs in by_field(all_runs, "env").items():
+        for scored in FORMULATIONS:
+            name = f"eval-{scored}-{env}.png"
+            rows = draw(notes, name, plots.curves, runs, f"eval-{scored}", "formulation",
+                         figures / name, title=f"{env}: return on the {scored} task")
+            last = last_points(rows)
+            cells = [ci(last[f]) if f in last else "-" for f in FORMULATIONS]
+            lines.append(f"| {env} | [{scored}](figures/{name}) | " + " | ".join(cells) + " |")
+    lines += ["", *[n for n in notes if n.startswith("- ")]]
+    sections.append(Section("Formulations (Sec. 4): cross-formulation evaluation", lines,
+                            failures))
+    return sections
+
+
+def timeouts_study(settings: Settings) -> list[Section]:
+    """Sec. 5: minimum-time learning curves per time limit beside the initial policy's target
+    hits for the same time limits."""
+    from mintime import hits, plots
+
+    envs = settings.envs or TIMEOUT_ENVS
+    time_limits = settings.time_limits or TIMEOUT_TIME_LIMITS
+    warmup = scaled(TIMEOUT_WARMUP, settings.scale)
+    figures = settings.out / "figures"
+    lines = [f"Minimum-time SAC, time limits {', '.join(map(str, time_limits))}, reset penalty "
+             f"20, {warmup:,} warm-up steps, the goal without the velocity condition; the "
+             f"initial policy's target hits in 20K steps for the same time limits "
+             f"({settings.seeds} seeds). Return at the last step: the mean across runs, 95% "
+             "bootstrap CI. The paper: final performance follows the hit count.", "",
+             "| task | steps per run | time limit | mean target hits (95% CI) | return at the "
+             "last step | runs |", "|---|---|---|---|---|---|"]
+    failures, hit_files, notes, pictures = [], [], [], []
+    for env in envs:
+        start = time.perf_counter()
+        steps = scaled(BUDGETS[env], settings.scale)
+        env_kwargs = velocity_free(env)
+        result = hits.count_hits(env, time_limits, list(range(settings.seeds)),
+                                 env_kwargs=env_kwargs)
+        hits.write_outputs(result, hits.recommend(result), settings.out / "hits" / env)
+        hit_files.append(settings.out / "hits" / env / "hits.csv")
+        base = {"formulation": "min-time", "steps": steps, "warmup": warmup,
+                "env_kwargs": env_kwargs, "checkpoint_every": min(10_000, max(1000, steps // 10)),
+                "save_every": max(1000, steps // 4)}
+        runs, failed = sweep_task(settings, env, base, {"time_limit": list(time_limits),
+                                                        "seed": list(range(settings.seeds))})
+        failures += failed
+        last: dict[str, dict] = {}
+        if runs:
+            name = f"learning-{env}.png"
+            rows = draw(pictures, name, plots.curves, runs, "return", "time_limit",
+                         figures / name, title=f"{env}: minimum-time return by time limit")
+            last = last_points(rows)
+        low, high = result.ci95()
+        for t, mean_hits, lo, hi in zip(time_limits, result.mean(), low, high, strict=True):
+            point = last.get(str(t))
+            lines.append(f"| {env} | {steps:,} | {t} | {mean_hits:.1f} ({interval(lo, hi)}) | "
+                         f"{ci(point) if point else '-'} | {point['n'] if point else 0} |")
+        notes.append(hits_vs_return(env, time_limits, result.mean(), last,
+                                     time.perf_counter() - start))
+    draw(pictures, "hits.png", plots.hits_histogram, hit_files, figures / "hits.png",
+          title="initial-policy target hits in 20K steps")
+    lines += ["", *notes, "", *pictures]
+    return [Section("Time limits (Sec. 5)", lines, failures)]
+
+
+def hits_study(settings: Settings) -> list[Section]:
+    """Sec. 5: the initial policy's target hits per time limit on each task."""
+    from mintime import hits, plots
+
+    envs = settings.envs or HIT_ENVS
+    time_limits = settings.time_limits or hits.DEFAULT_TIME_LIMITS
+    figures = settings.out / "figures"
+    lines = [f"The initial policy (SAC's, tanh of N(0, I)) for 20K steps per seed, "
+             f"{settings.seeds} seeds, reset penalty 20, the goal without the velocity "
+             "condition (Sec. 5's code). Mean target hits with a 95% CI (Student's t over "
+             "seeds); Sec. 6's bar: 10 hits per 20K steps.", "",
+             "| task | " + " | ".join(f"T={t}" for t in time_limits) + " | recommended |",
+             "|---|" + "---|" * (len(time_limits) + 1)]
+    hit_files = []
+    for env in envs:
+        result = hits.count_hits(env, time_limits, list(range(settings.seeds)),
+                                 env_kwargs=velocity_free(env))
+        recommendation = hits.recommend(result)
+        hits.write_outputs(result, recommendation, settings.out / "hits" / env)
+        hit_files.append(settings.out / "hits" / env / "hits.csv")
+        verdict = (f"{recommendation.time_limit}" if recommendation.meets_threshold
+                   else f"none meets the bar (best {recommendation.time_limit})")
+        lines.append(f"| {env} | " + " | ".join(f"{m:.1f}" for m in result.mean())
+                     + f" | {verdict} |")
+    figure: list[str] = []
+    draw(figure, "hits.png", plots.hits_histogram, hit_files, figures / "hits.png",
+          title="initial-policy target hits in 20K steps")
+    lines += ["", *figure]
+    return [Section("Target hits (Sec. 5)", lines, [])]
+
+
+STUDY_FUNCTIONS = {"formulations": formulations_study, "timeouts": timeouts_study,
+                   "hits": hits_study}
+
+
+def reproduce(settings: Settings) -> int:
+    """Run a study and write OUT/report.md. 0: every run finished; 1: some failed."""
+    from mintime.rundir import atomic_write_text
+
+    settings.out.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    sections = STUDY_FUNCTIONS[settings.study](settings)
+    wall = time.perf_counter() - start
+    failures = [f for s in sections for f in s.failures]
+    report = report_text(settings, sections, failures, wall)
+    atomic_write_text(settings.out / "report.md", report)
+    print(f"wrote {settings.out / 'report.md'} ({duration(wall)})")
+    for failure in failures:
+        print(f"failed: {failure}", file=sys.stderr)
+    return 1 if failures else 0
