@@ -45,6 +45,10 @@ simulator's front camera; otherwise an OpenCV source (`mintime.robots.camera.mak
 
 Tested (tests/test_create2.py) against the simulator on a real pty with real pyserial and real
 threads; no Create 2 was attached. See docs/robots/create2.md.
+
+One concept, one module (a little over 500 lines): the driver of one robot as the paper's task
+uses it, its state, safety and reset being the device half of one RobotTask (the bytes it
+speaks live in `open_interface`, its simulated room in `create2_sim`).
 """
 
 from __future__ import annotations

@@ -35,6 +35,10 @@ runs on the wall clock sped up by `speedup`, since no host command paces it.
 Faults for tests: `inject_wheel_drop`, `inject_cliff`, `set_battery`, `inject_garbage` (bytes
 on the line before the next frame), `drop_frames` (frames not sent), `corrupt_frames` (a data
 byte flipped), `clear_faults`.
+
+One simulated robot in one module (over the project's ~500 lines on purpose): the world's
+physics and the OI face that drives it share one state (modes, latched faults, the stream's
+clock) as the spec defines it. If it must be cut, the seam is before `SimulatedCreate2`.
 """
 
 from __future__ import annotations

@@ -31,6 +31,9 @@ discards one byte and searches again (a false header inside garbage is skipped w
 the real frame behind it).
 
 Tested in tests/test_create2.py against byte sequences worked out by hand from the spec.
+
+One concept, one module (a little over 500 lines): one specification's encoding, the opcodes,
+packet tables and the frame parser that must agree with each other byte for byte.
 """
 
 from __future__ import annotations
