@@ -149,7 +149,7 @@ def test_reacher_velocity_tolerance_defaults_follow_formulation():
     assert mintime.make("reacher-hard", formulation="guiding").unwrapped.velocity_tolerance is None
     env = mintime.make("reacher-easy", velocity_tolerance=None)
     assert env.unwrapped.velocity_tolerance is None
-    with pytest.raises(ValueError, match="velocity_tolerance"):
+    with pytest.raises(UserError, match="velocity_tolerance"):
         mintime.make("reacher-easy", velocity_tolerance=-1.0)
 
 

@@ -25,6 +25,7 @@ import pytest
 import torch
 import zmq
 
+from mintime.agents.configs import SACConfig
 from mintime.remote import wire
 from tests.processes import finish, free_port, spawn, wait_for
 
@@ -268,8 +269,8 @@ def test_a_diverging_learner_exits_1_naming_the_step_and_keeps_its_checkpoint(tm
     learner_dir = tmp_path / "learner"
     serve = spawn("learner", "--listen", address, "--token", TOKEN, "--run-dir",
                   str(learner_dir), "--checkpoint-every", "50", "--quiet")
-    config = TrainConfig(env="dot-reacher-easy", hidden=(16, 16), warmup=100, batch_size=32,
-                         critic_lr=1e30, threads=1)
+    config = TrainConfig(env="dot-reacher-easy", sac=SACConfig(hidden=(16, 16), critic_lr=1e30),
+                         warmup=100, batch_size=32, threads=1)
     env = mintime.make("dot-reacher-easy", time_limit=20)
     rng = np.random.default_rng(0)
     robot = RobotEndpoint.connect(address, TOKEN,

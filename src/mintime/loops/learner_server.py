@@ -114,7 +114,9 @@ class LearnerServer:
             self.policy_version = state["policy_version"]
             self.log = self.run.csv("metrics.csv", LEARNER_COLUMNS, state["log_offset"])
             self._wall0 = state["wall_time"]
-        self._persisted = self.endpoint.transitions_received
+        # What the checkpoint holds: nothing for a new learner (the transitions that came
+        # with the hello are added after this), the checkpoint's for a resumed one.
+        self._persisted = self.learner.received
         self._start_time = time.perf_counter()
         self._updates0 = self.learner.updates
         self._say(f"learner: {config.env} ({config.formulation}) from robot stream "
