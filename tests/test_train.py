@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import csv
-import hashlib
 import json
 import signal
 import time
@@ -16,31 +14,23 @@ from mintime.agents.configs import SACConfig
 from mintime.cli import main
 from mintime.config import TrainConfig, load_config
 from mintime.loops.actor import EPISODE_COLUMNS
-from tests.processes import spawn, wait_for
+from tests import helpers
+from tests.helpers import (
+    initial_policy_returns,
+    one_line_error,
+    read_rows,
+    spawn,
+    tree_digest,
+    wait_for,
+    without_clock,
+)
 
-# A small, fast run: dot-reacher with a large goal region and a short time limit has many
-# task episodes (and timeouts).
-FAST = ["--env", "dot-reacher-easy", "--env-kwargs", "pos_tolerance:0.5", "vel_tolerance:0.3",
-        "--time-limit", "20", "--hidden", "32,32", "--warmup", "200", "--batch-size", "32",
-        "--threads", "1", "--quiet"]
+# The shared fast run with a larger network and a longer warm-up.
+FAST = [*helpers.FAST, "--hidden", "32,32", "--warmup", "200"]
 
 
 def train(*args: str) -> int:
     return main(["train", *args])
-
-
-def read_rows(path: Path) -> list[dict[str, str]]:
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
-
-
-def without_wall_time(rows: list[dict[str, str]]) -> list[dict[str, str]]:
-    return [{k: v for k, v in r.items() if k != "wall_time"} for r in rows]
-
-
-def tree_digest(folder: Path) -> dict[str, str]:
-    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
 # -- configuration ------------------------------------------------------------------------
@@ -89,8 +79,8 @@ def test_config_file_repeats_a_run_exactly(tmp_path):
     assert train(*FAST, "--steps", "1500", "--run-dir", str(tmp_path / "a")) == 0
     assert train("--config", str(tmp_path / "a" / "config.yaml"), "--quiet",
                  "--run-dir", str(tmp_path / "b")) == 0
-    assert (without_wall_time(read_rows(tmp_path / "a" / "episodes.csv"))
-            == without_wall_time(read_rows(tmp_path / "b" / "episodes.csv")))
+    assert (without_clock(read_rows(tmp_path / "a" / "episodes.csv"))
+            == without_clock(read_rows(tmp_path / "b" / "episodes.csv")))
 
 
 @pytest.mark.parametrize(
@@ -113,8 +103,7 @@ def test_config_file_repeats_a_run_exactly(tmp_path):
 def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, args, message):
     run = tmp_path / "run"
     assert train("--quiet", "--run-dir", str(run), *args) == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and message in err
+    assert message in one_line_error(capsys)
     assert not run.exists()
 
 
@@ -122,8 +111,7 @@ def test_unwritable_run_directory_exit_2(tmp_path, capsys):
     blocker = tmp_path / "file"
     blocker.write_text("not a directory")
     assert train(*FAST, "--steps", "100", "--run-dir", str(blocker / "run")) == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "cannot create run directory" in err
+    assert "cannot create run directory" in one_line_error(capsys)
     assert blocker.read_text() == "not a directory"
 
 
@@ -211,8 +199,8 @@ def test_resume_with_more_steps_equals_one_longer_run(tmp_path):
     assert train("--resume", str(tmp_path / "short"), "--steps", "2400", "--quiet") == 0
     long_rows = read_rows(tmp_path / "long" / "episodes.csv")
     assert len(long_rows) > 10
-    assert without_wall_time(read_rows(tmp_path / "short" / "episodes.csv")) == \
-        without_wall_time(long_rows)
+    assert without_clock(read_rows(tmp_path / "short" / "episodes.csv")) == \
+        without_clock(long_rows)
     assert load_config(tmp_path / "short" / "config.yaml").steps == 2400
 
 
@@ -243,15 +231,11 @@ def test_corrupt_checkpoint_falls_back_then_exit_2_when_none_valid(tmp_path, cap
     del older
 
 
-def _spawn(args: list[str]):
-    return spawn("train", *args)
-
-
 def test_sigkill_at_any_moment_then_resume_gives_the_uninterrupted_episodes(tmp_path):
     args = [*FAST, "--steps", "5000", "--checkpoint-every", "600", "--save-every", "1000",
             "--eval-every", "900", "--eval-episodes", "2"]
-    reference = _spawn([*args, "--run-dir", str(tmp_path / "ref")])
-    victim = _spawn([*args, "--run-dir", str(tmp_path / "victim")])
+    reference = spawn("train", *args, "--run-dir", str(tmp_path / "ref"))
+    victim = spawn("train", *args, "--run-dir", str(tmp_path / "victim"))
     checkpoints = tmp_path / "victim" / "checkpoints"
     wait_for(lambda: len(list(checkpoints.glob("*.sha256"))) >= 2 or victim.poll() is not None)
     time.sleep(float(np.random.default_rng().uniform(0.0, 0.5)))  # any moment after
@@ -259,13 +243,13 @@ def test_sigkill_at_any_moment_then_resume_gives_the_uninterrupted_episodes(tmp_
     victim.wait()
     assert victim.returncode == -signal.SIGKILL, "the run finished before it could be killed"
     assert not (tmp_path / "victim" / "summary.json").exists()
-    resumed = _spawn(["--resume", str(tmp_path / "victim"), "--quiet"])
+    resumed = spawn("train", "--resume", str(tmp_path / "victim"), "--quiet")
     assert resumed.wait(timeout=300) == 0, resumed.stderr.read()
     assert reference.wait(timeout=300) == 0, reference.stderr.read()
     ref_rows = read_rows(tmp_path / "ref" / "episodes.csv")
     assert len(ref_rows) > 50
-    assert without_wall_time(read_rows(tmp_path / "victim" / "episodes.csv")) == \
-        without_wall_time(ref_rows)
+    assert without_clock(read_rows(tmp_path / "victim" / "episodes.csv")) == \
+        without_clock(ref_rows)
     ref_eval = read_rows(tmp_path / "ref" / "eval.csv")
     assert len(ref_eval) == 3 * 5  # steps 900, 1800, ..., 4500
     assert read_rows(tmp_path / "victim" / "eval.csv") == ref_eval
@@ -273,8 +257,8 @@ def test_sigkill_at_any_moment_then_resume_gives_the_uninterrupted_episodes(tmp_
 
 def test_sigterm_checkpoints_and_exits_cleanly(tmp_path):
     run = tmp_path / "r"
-    process = _spawn([*FAST, "--steps", "1000000", "--checkpoint-every", "100000",
-                      "--run-dir", str(run)])
+    process = spawn("train", *FAST, "--steps", "1000000", "--checkpoint-every", "100000",
+                    "--run-dir", str(run))
     wait_for(lambda: (run / "episodes.csv").is_file()
               and len(read_rows(run / "episodes.csv")) > 5)
     process.send_signal(signal.SIGTERM)
@@ -300,24 +284,12 @@ def test_non_finite_loss_stops_naming_the_step_and_keeps_checkpoint(tmp_path, ca
 # -- learning -----------------------------------------------------------------------------
 def test_sac_learns_minimum_time_dot_reacher(tmp_path):
     """The return clearly improves over the initial policy's on dot-reacher-easy."""
-    import mintime
-
     run = tmp_path / "learn"
     assert train("--env", "dot-reacher-easy", "--time-limit", "50", "--hidden", "64,64",
                  "--steps", "12000", "--threads", "1", "--quiet", "--seed", "0",
                  "--run-dir", str(run)) == 0
     # The initial policy tanh(N(0, I)) on the same task and budget.
-    env = mintime.make("dot-reacher-easy", time_limit=50, reset_penalty=20, seed=1)
-    env.reset()
-    rng = np.random.default_rng(1)
-    initial, step = [], 0
-    while step < 12000:
-        _, _, terminated, truncated, info = env.step(np.tanh(rng.standard_normal(2)))
-        step += 1 + 20 * info["timeout"]
-        if terminated:
-            initial.append(info["task_episode"]["return"])
-        if terminated or truncated:
-            env.reset()
+    initial = initial_policy_returns(steps=12000, time_limit=50, reset_penalty=20, seed=1)
     learned = [float(r["return"]) for r in read_rows(run / "episodes.csv")][-20:]
     assert np.mean(learned) > 0.25 * np.mean(initial), (np.mean(learned), np.mean(initial))
     assert np.mean(learned) > -60
@@ -343,8 +315,8 @@ def test_time_limit_auto_runs_the_hit_diagnostic_and_records_it(tmp_path, capsys
     assert train("--config", str(run / "config.yaml"), "--quiet",
                  "--run-dir", str(tmp_path / "again")) == 0
     assert not (tmp_path / "again" / "hits").exists()
-    assert (without_wall_time(read_rows(run / "episodes.csv"))
-            == without_wall_time(read_rows(tmp_path / "again" / "episodes.csv")))
+    assert (without_clock(read_rows(run / "episodes.csv"))
+            == without_clock(read_rows(tmp_path / "again" / "episodes.csv")))
 
 
 def test_time_limit_must_be_positive_or_auto(tmp_path, capsys):
