@@ -31,17 +31,9 @@ from mintime.robots.create2_sim import (  # noqa: E402
     running_simulator,
 )
 from mintime.robots.device import RobotSafetyStop  # noqa: E402
+from tests.helpers import wait_for  # noqa: E402
 
 SMALL = (60, 80)   # a smaller image keeps the task tests fast; the goal is a fraction
-
-
-def wait_for(condition, timeout: float = 2.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if condition():
-            return True
-        time.sleep(0.005)
-    return condition()
 
 
 # -- the Open Interface, by hand ------------------------------------------------------------------
@@ -173,7 +165,7 @@ def test_drive_direct_moves_the_robot_and_stop_stops_it(sim, robot):
     assert after[0] < before[0] and after[1] > before[1]
     assert sim.pose()[2] > 0.15                     # counter-clockwise
     robot.stop()
-    assert wait_for(lambda: sim.world.left == 0 and sim.world.right == 0)
+    wait_for(lambda: sim.world.left == 0 and sim.world.right == 0, timeout=2.0)
     time.sleep(0.05)
     resting = robot.read().position
     time.sleep(0.1)
@@ -191,7 +183,7 @@ def test_the_driver_survives_garbage_corrupted_and_dropped_frames(sim, robot):
     assert robot.parser.bad_frames >= 2 and robot.parser.discarded >= 256
     # Frames kept coming after the faults and still agree with the simulator.
     seen = robot.frames
-    assert wait_for(lambda: robot.frames >= seen + 3)
+    wait_for(lambda: robot.frames >= seen + 3, timeout=2.0)
     state = robot.read()
     assert state.velocity.tolist() == [0.05, 0.05]
     assert state.flags["oi_mode"] == oi.OIMode.SAFE
@@ -252,7 +244,7 @@ def test_close_stops_pauses_and_closes_the_interface(sim):
     device.command(np.array([80.0, 80.0]))
     device.close()
     device.close()                                  # idempotent
-    assert wait_for(lambda: sim.mode == oi.OIMode.OFF)
+    wait_for(lambda: sim.mode == oi.OIMode.OFF, timeout=2.0)
     assert sim.commands[-3:] == [oi.Opcode.DRIVE_DIRECT, oi.Opcode.PAUSE_RESUME_STREAM,
                                  oi.Opcode.STOP]
     assert sim.world.left == 0 and sim.world.right == 0
@@ -389,4 +381,4 @@ def test_robot_sim_starts_its_simulator_and_close_stops_it():
     assert env.overruns <= 2
     env.close()
     assert running_simulator(port) is None and not sim._thread.is_alive()
-    assert wait_for(lambda: threading.active_count() <= threads)
+    wait_for(lambda: threading.active_count() <= threads, timeout=2.0)

@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import csv
-
 import numpy as np
 import pytest
 
 import mintime
 from mintime.cli import main
 from mintime.evaluate import EVALUATION_COLUMNS, goal_flags, goal_metrics
+from tests.helpers import one_line_error, read_rows
 
 
 def test_goal_metrics_on_scripted_trajectories():
@@ -61,8 +60,7 @@ def test_evaluate_writes_evaluation_csv_and_prints_summary(trained_run, capsys):
     out = capsys.readouterr().out
     assert "steps on goal" in out and "steps to goal" in out
     assert "of 6)" in out  # how many episodes reached the goal, out of 6
-    with open(trained_run / "evaluation.csv", newline="") as f:
-        rows = list(csv.DictReader(f))
+    rows = read_rows(trained_run / "evaluation.csv")
     assert tuple(rows[0]) == EVALUATION_COLUMNS and len(rows) == 6
     for r in rows:
         assert 0 <= int(r["steps_on_goal"]) <= 40
@@ -70,8 +68,8 @@ def test_evaluate_writes_evaluation_csv_and_prints_summary(trained_run, capsys):
     first = sorted(int(p.stem.split("_")[1]) for p in (trained_run / "snapshots").glob("*.pt"))[0]
     assert main(["evaluate", str(trained_run), "--snapshot", str(first), "--episodes", "2",
                  "--episode-steps", "10"]) == 0
-    with open(trained_run / "evaluation.csv", newline="") as f:
-        assert {r["snapshot_step"] for r in csv.DictReader(f)} == {str(first)}
+    assert {r["snapshot_step"] for r in read_rows(trained_run / "evaluation.csv")} == {
+        str(first)}
 
 
 @pytest.mark.parametrize(("args", "message"), [
@@ -83,8 +81,7 @@ def test_evaluate_bad_input_exit_2(trained_run, capsys, args, message):
     before = (trained_run / "evaluation.csv").read_bytes() \
         if (trained_run / "evaluation.csv").exists() else None
     assert main(["evaluate", str(trained_run), *args]) == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and message in err
+    assert message in one_line_error(capsys)
     after = (trained_run / "evaluation.csv").read_bytes() \
         if (trained_run / "evaluation.csv").exists() else None
     assert before == after
@@ -193,18 +190,13 @@ TINY = ["--env", "dot-reacher-easy", "--time-limit", "30", "--hidden", "16,16", 
         "--save-every", "200"]
 
 
-def _rows(path):
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
-
-
 def test_eval_every_writes_eval_csv_and_leaves_training_unchanged(tmp_path):
     from mintime.evaluate import EVAL_COLUMNS
 
     assert main(["train", *TINY, "--run-dir", str(tmp_path / "plain")]) == 0
     assert main(["train", *TINY, "--eval-every", "200", "--eval-episodes", "3", "--run-dir",
                  str(tmp_path / "eval")]) == 0
-    rows = _rows(tmp_path / "eval" / "eval.csv")
+    rows = read_rows(tmp_path / "eval" / "eval.csv")
     assert tuple(rows[0]) == EVAL_COLUMNS
     assert [(r["step"], r["formulation"]) for r in rows] == [
         (str(s), f) for s in (200, 400, 600) for f in ("guiding", "contact", "min-time")]
@@ -213,15 +205,15 @@ def test_eval_every_writes_eval_csv_and_leaves_training_unchanged(tmp_path):
 
     def trajectory(run):
         return [{k: v for k, v in r.items() if k != "wall_time"}
-                for r in _rows(tmp_path / run / "episodes.csv")]
+                for r in read_rows(tmp_path / run / "episodes.csv")]
 
     assert trajectory("plain") == trajectory("eval")  # evaluating drew no training randomness
 
     # Afterwards, from the snapshots: the same protocol gives the same numbers.
-    before = _rows(tmp_path / "eval" / "eval.csv")
+    before = read_rows(tmp_path / "eval" / "eval.csv")
     assert main(["evaluate", str(tmp_path / "eval"), "--all-snapshots", "--formulation",
                  "guiding", "--episodes", "4"]) == 0
-    after = _rows(tmp_path / "eval" / "eval.csv")
+    after = read_rows(tmp_path / "eval" / "eval.csv")
     assert [r for r in after if r["formulation"] != "guiding"] == \
         [r for r in before if r["formulation"] != "guiding"]
     guiding = [r for r in after if r["formulation"] == "guiding"]
@@ -238,7 +230,7 @@ def test_evaluate_all_snapshots_formulation_on_a_run_without_eval(tmp_path, caps
     assert main(["evaluate", str(run), "--all-snapshots", "--formulation", "all",
                  "--episodes", "3", "--seed", str(seeds(0)["eval"])]) == 0
     assert "min-time scored with time limit 30, reset penalty 20" in capsys.readouterr().out
-    rows = _rows(run / "eval.csv")
+    rows = read_rows(run / "eval.csv")
     assert len(rows) == 9  # 3 snapshots x 3 formulations
     # Exactly what training's evaluation computes for the same snapshot and seed.
     config = mintime.config.load_config(run / "config.yaml")
@@ -257,6 +249,5 @@ def test_evaluate_formulation_refuses_a_run_still_writing_eval_csv(tmp_path, cap
     (run / "summary.json").unlink()  # as if it were still training
     before = (run / "eval.csv").read_bytes()
     assert main(["evaluate", str(run), "--formulation", "contact"]) == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "eval.csv" in err
+    assert "eval.csv" in one_line_error(capsys)
     assert (run / "eval.csv").read_bytes() == before

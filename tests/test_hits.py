@@ -3,7 +3,6 @@ accounting, the recommendation, and `mintime hits`."""
 
 from __future__ import annotations
 
-import csv
 import json
 from pathlib import Path
 
@@ -14,6 +13,7 @@ from mintime import hits
 from mintime.cli import main
 from mintime.envs.dm_control_tasks import ReacherEnv
 from mintime.errors import UserError
+from tests.helpers import read_rows
 
 COUNTS = ("target_hits", "timeouts", "env_steps")
 # 3: many short sub-episodes (and resets); 130 > hits.fast.CHUNK: a sub-episode spans uneven
@@ -264,10 +264,8 @@ def test_cli_writes_csv_png_json_and_prints_the_recommendation(tmp_path, capsys)
                       "--steps", "1000", "--env-kwargs", "velocity_tolerance:None",
                       "--out", str(out), "--threads", "1")
     assert status == 0
-    with open(out / "hits.csv", newline="") as f:
-        reader = csv.DictReader(f)
-        rows = list(reader)
-    assert tuple(reader.fieldnames) == hits.CSV_COLUMNS
+    rows = read_rows(out / "hits.csv")
+    assert rows and tuple(rows[0]) == hits.CSV_COLUMNS
     assert [(r["time_limit"], r["seed"]) for r in rows] == [
         (t, s) for t in ("5", "60") for s in ("0", "1", "2")]
     assert {r["env"] for r in rows} == {"reacher-easy"}

@@ -3,11 +3,10 @@ resume, the goal-size curriculum, and evaluation of pixel policies (tiny images)
 
 from __future__ import annotations
 
-import csv
-
 import pytest
 
 from mintime.cli import main
+from tests.helpers import one_line_error, read_rows, without_clock
 
 TINY = ["--env", "visual-reacher-easy", "--env-kwargs", "image_size:40,40", "--time-limit",
         "40", "--hidden", "16,16", "--warmup", "60", "--batch-size", "8", "--buffer-size",
@@ -15,34 +14,24 @@ TINY = ["--env", "visual-reacher-easy", "--env-kwargs", "image_size:40,40", "--t
         "--checkpoint-every", "150"]
 
 
-def _rows(path):
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
-
-
-def _without_wall_time(rows):
-    return [{k: v for k, v in r.items() if k not in ("wall_time", "steps_per_second",
-                                                       "updates_per_second")} for r in rows]
-
-
 def test_pixel_run_resumes_exactly(tmp_path):
     assert main(["train", *TINY, "--steps", "300", "--run-dir", str(tmp_path / "long")]) == 0
     assert main(["train", *TINY, "--steps", "150", "--run-dir", str(tmp_path / "short")]) == 0
     assert main(["train", "--resume", str(tmp_path / "short"), "--steps", "300",
                  "--quiet"]) == 0
-    long = _rows(tmp_path / "long" / "metrics.csv")
+    long = read_rows(tmp_path / "long" / "metrics.csv")
     assert len(long) == 6 and float(long[-1]["updates"]) > 0
-    assert _without_wall_time(_rows(tmp_path / "short" / "metrics.csv")) == \
-        _without_wall_time(long)
-    assert _without_wall_time(_rows(tmp_path / "short" / "episodes.csv")) == \
-        _without_wall_time(_rows(tmp_path / "long" / "episodes.csv"))
+    assert without_clock(read_rows(tmp_path / "short" / "metrics.csv")) == \
+        without_clock(long)
+    assert without_clock(read_rows(tmp_path / "short" / "episodes.csv")) == \
+        without_clock(read_rows(tmp_path / "long" / "episodes.csv"))
 
 
 def test_curriculum_moves_the_goal_size_and_is_logged(tmp_path):
     run = tmp_path / "run"
     assert main(["train", *TINY, "--steps", "300", "--curriculum",
                  "target_size:0.08-0.02@200", "--run-dir", str(run)]) == 0
-    values = [float(r["goal_parameter"]) for r in _rows(run / "metrics.csv")]
+    values = [float(r["goal_parameter"]) for r in read_rows(run / "metrics.csv")]
     # Applied at each reset: the value of the step of the last reset before each log row.
     assert values == sorted(values, reverse=True) and values[0] <= 0.08
     assert values[-1] == pytest.approx(0.02)
@@ -51,8 +40,7 @@ def test_curriculum_moves_the_goal_size_and_is_logged(tmp_path):
 def test_curriculum_for_a_parameter_the_env_lacks_is_refused(tmp_path, capsys):
     assert main(["train", *TINY, "--steps", "100", "--curriculum",
                  "goal_fraction:0.1-0.2@100", "--run-dir", str(tmp_path / "r")]) == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "goal_fraction" in err
+    assert "goal_fraction" in one_line_error(capsys)
     assert not (tmp_path / "r").exists()
 
 
@@ -60,11 +48,11 @@ def test_pixel_policies_evaluate_and_score_across_formulations(tmp_path, capsys)
     run = tmp_path / "run"
     assert main(["train", *TINY, "--steps", "150", "--eval-every", "150", "--eval-episodes",
                  "2", "--run-dir", str(run)]) == 0
-    assert {r["formulation"] for r in _rows(run / "eval.csv")} == {"guiding", "contact",
+    assert {r["formulation"] for r in read_rows(run / "eval.csv")} == {"guiding", "contact",
                                                                    "min-time"}
     assert main(["evaluate", str(run), "--episodes", "3", "--episode-steps", "20",
                  "--threads", "1"]) == 0
-    assert len(_rows(run / "evaluation.csv")) == 3
+    assert len(read_rows(run / "evaluation.csv")) == 3
     assert "steps on goal" in capsys.readouterr().out
 
 

@@ -2,25 +2,15 @@
 
 from __future__ import annotations
 
-import csv
 import json
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from mintime.cli import main
 from mintime.realtime import TIMING_COLUMNS, Rate, TimingStats
-
-FAST = ["--env", "dot-reacher-easy", "--env-kwargs", "pos_tolerance:0.5", "vel_tolerance:0.3",
-        "--time-limit", "20", "--hidden", "16,16", "--warmup", "100", "--batch-size", "32",
-        "--threads", "1", "--quiet"]
-
-
-def read_rows(path: Path) -> list[dict[str, str]]:
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
+from tests.helpers import FAST, one_line_error, read_rows
 
 
 def test_rate_holds_a_10ms_period():
@@ -114,8 +104,7 @@ def test_action_repeat_steps_the_env_k_times_per_cycle(tmp_path):
 def test_bad_timing_input_is_one_line_and_exit_2(tmp_path, capsys, args, message):
     run = tmp_path / "r"
     assert main(["train", *FAST, *args, "--run-dir", str(run)]) == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and message in err
+    assert message in one_line_error(capsys)
     assert not run.exists()
 
 

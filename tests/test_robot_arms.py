@@ -22,6 +22,7 @@ from mintime.robots.device import RobotSafetyStop
 from mintime.robots.franka_sim import PANDA_START, SimulatedPanda, panda_fk
 from mintime.robots.safety import WorkspaceBox
 from mintime.robots.ur5_sim import SimulatedUR5
+from tests.helpers import first_hit
 
 
 def ur5_device(**kwargs) -> tuple[ur5.UR5Device, SimulatedUR5]:
@@ -36,20 +37,6 @@ def franka_device(**kwargs) -> tuple[franka.FrankaDevice, SimulatedPanda]:
     device = franka.FrankaDevice("sim", connect_sdk=franka.simulated_sdk(world), **kwargs)
     device.connect()
     return device, world
-
-
-def first_hit(env, steps: int, seed: int) -> int | None:
-    """The env step at which a uniform random policy first reaches the goal (timeouts reset,
-    keeping the goal), or None within `steps`."""
-    rng = np.random.default_rng(seed)
-    env.reset(seed=seed)
-    for step in range(steps):
-        _, _, terminated, truncated, _ = env.step(rng.uniform(-1, 1, env.action_space.shape))
-        if terminated:
-            return step
-        if truncated:
-            env.reset()
-    return None
 
 
 # -- UR5 -----------------------------------------------------------------------------------------

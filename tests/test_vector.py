@@ -20,6 +20,7 @@ from mintime.formulations import GuidingReward, MinimumTime
 from mintime.robots import vector
 from mintime.robots.device import RobotSafetyStop
 from mintime.robots.vector_sim import VECTOR_TRACK, SimulatedVector
+from tests.helpers import first_hit
 
 
 def vector_device() -> tuple[vector.VectorDevice, SimulatedVector]:
@@ -133,15 +134,7 @@ def test_random_policy_hits() -> None:
     """A uniform random policy reaches the goal (seed 0: after 260 steps;
     docs/robots/vector.md has the hit counts per 20K steps)."""
     env = MinimumTime(vector.make(realtime=False, seed=0), time_limit=vector.TIME_LIMIT)
-    rng = np.random.default_rng(0)
-    env.reset(seed=0)
-    for _ in range(400):
-        _, _, terminated, truncated, _ = env.step(rng.uniform(-1, 1, 2))
-        if terminated:
-            break
-        if truncated:
-            env.reset()
-    assert terminated
+    assert first_hit(env, 400, seed=0) is not None
     env.close()
 
 

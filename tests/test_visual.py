@@ -16,6 +16,7 @@ from mintime.curriculum import parse_curriculum
 from mintime.envs.sim_visual_reacher import SimVisualReacherEnv
 from mintime.envs.visual import latest_frame
 from mintime.errors import UserError
+from tests.helpers import random_actions
 
 PIXEL_ENVS = {  # id: (proprio size, action size, default (H, W))
     "visual-reacher-easy": (2, 2, (100, 100)),
@@ -28,10 +29,6 @@ SMALL = (24, 32)
 
 def make(env_id, formulation="min-time", image_size=SMALL, **options):
     return mintime.make(env_id, formulation=formulation, image_size=image_size, **options)
-
-
-def actions(n, dim, seed=0):
-    return np.random.default_rng(seed).uniform(-1, 1, size=(n, dim)).astype(np.float32)
 
 
 def frames_of(pixels):
@@ -87,7 +84,7 @@ def test_frame_stack_across_steps_and_resets(env_id):
     frames = frames_of(obs["pixels"])
     assert all(np.array_equal(f, frames[0]) for f in frames)  # the first frame, repeated
     handed_out, kept = obs["pixels"], obs["pixels"].copy()
-    for k, a in enumerate(actions(4, dim)):
+    for k, a in enumerate(random_actions(4, dim)):
         new, _, terminated, truncated, info = env.step(a)
         # Oldest first: the new stack is the old one moved up by a frame, plus the new frame.
         np.testing.assert_array_equal(new["pixels"][:6], obs["pixels"][3:])
@@ -116,7 +113,7 @@ def test_visual_task_follows_its_state_task(env_id):
     proprio = slice(4, 6) if "reacher" in env_id else slice(4, 8)
     obs, _ = visual.reset()
     expected, _ = state.reset()
-    for a in actions(70, 2, seed=2):
+    for a in random_actions(70, 2, seed=2):
         np.testing.assert_array_equal(obs["proprio"], expected[proprio])
         obs, r1, term1, trunc1, info1 = visual.step(a)
         expected, r2, term2, trunc2, info2 = state.step(a)
@@ -157,7 +154,7 @@ def test_reacher_camera_framing():
 def test_state_round_trip_continues_bit_exactly(env_id, formulation):
     options = {"time_limit": 15} if formulation == "min-time" else {"episode_length": 25}
     env = make(env_id, formulation, seed=2, **options)
-    acts = actions(60, env.action_space.shape[0], seed=5)
+    acts = random_actions(60, env.action_space.shape[0], seed=5)
     env.reset()
     for a in acts[:22]:
         *_, terminated, truncated, _ = env.step(a)
@@ -308,7 +305,7 @@ def test_sim_visual_reacher_same_seed_same_episode():
     def run(seed):
         env = make("sim-visual-reacher", time_limit=10, seed=seed)
         out = [env.reset()[0]["pixels"]]
-        for a in actions(25, 3):
+        for a in random_actions(25, 3):
             obs, _, terminated, truncated, _ = env.step(a)
             out.append(obs["pixels"])
             if terminated or truncated:
