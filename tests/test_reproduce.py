@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import csv
-
 import pytest
 
 from mintime.cli import main
 from mintime.reproduce import eval_every, scaled
+from tests.helpers import one_line_error, read_rows
 
 
 def test_scaled_budgets_and_evaluation_interval():
@@ -17,11 +16,6 @@ def test_scaled_budgets_and_evaluation_interval():
     assert scaled(20_000, 0.01) == 1000  # never below the floor
     assert eval_every(200_000) == 10_000 and eval_every(500_000) == 10_000  # Sec. 4
     assert eval_every(10_000) == 1000 and eval_every(25_000) == 1250  # ~20 points
-
-
-def _rows(path):
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
 
 
 def test_formulations_study_tiny(tmp_path):
@@ -36,11 +30,11 @@ def test_formulations_study_tiny(tmp_path):
                                             ("guiding", "contact", "min-time") for s in (0, 1))
     for run in runs:
         assert (run / "summary.json").is_file()
-        evaluation = _rows(run / "evaluation.csv")
+        evaluation = read_rows(run / "evaluation.csv")
         assert len(evaluation) == 8 and {r["snapshot_step"] for r in evaluation} != {""}
-        assert {r["formulation"] for r in _rows(run / "eval.csv")} == {
+        assert {r["formulation"] for r in read_rows(run / "eval.csv")} == {
             "guiding", "contact", "min-time"}
-    bars = _rows(out / "figures" / "steps-to-goal-reacher-easy.csv")
+    bars = read_rows(out / "figures" / "steps-to-goal-reacher-easy.csv")
     assert {r["group"] for r in bars} == {"guiding", "contact", "min-time"}
     # The report's table holds the figure's numbers.
     on_goal = next(r for r in bars if r["group"] == "guiding" and r["x"] == "steps_on_goal")
@@ -62,7 +56,7 @@ def test_timeouts_study_tiny(tmp_path):
                  "reacher-easy", "--time-limits", "5,1000", "--workers", "2", "--quiet",
                  "--out", str(out)]) == 0
     report = (out / "report.md").read_text()
-    hits = _rows(out / "hits" / "reacher-easy" / "hits.csv")
+    hits = read_rows(out / "hits" / "reacher-easy" / "hits.csv")
     assert {(r["time_limit"], r["seed"]) for r in hits} == {
         (t, s) for t in ("5", "1000") for s in ("0", "1")}
     runs = sorted(p.name for p in (out / "runs" / "reacher-easy" / "runs").iterdir())
@@ -82,6 +76,5 @@ def test_timeouts_study_tiny(tmp_path):
 ])
 def test_bad_input_exit_2(tmp_path, capsys, args, message):
     assert main(["reproduce", *args, "--out", str(tmp_path / "r")]) == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and message in err
+    assert message in one_line_error(capsys)
     assert not (tmp_path / "r").exists()

@@ -178,7 +178,7 @@ def test_a_safety_stop_checkpoints_exits_4_and_the_run_resumes(tmp_path, capsys)
 def test_a_robot_task_learns_in_async_and_remote_local_modes(tmp_path):
     """The paper's robots learn asynchronously (ReLoD): the learner process takes pixel
     transitions and sends the encoder and actor back; remote-local over loopback likewise."""
-    from tests.processes import finish, free_port, spawn
+    from tests.helpers import finish, free_port, spawn
 
     task = ["--env", "ur5-visual-reacher", "--env-kwargs", "realtime:False", "image_size:48,64",
             "--steps", "160", *SMALL]

@@ -3,14 +3,9 @@ among good ones, and a Ray sweep. The sweeps train for real, tiny runs on dot-re
 
 from __future__ import annotations
 
-import csv
-import hashlib
 import json
 import re
 import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -20,6 +15,7 @@ from mintime.cli import main
 from mintime.config import TrainConfig, dump_config, load_config
 from mintime.errors import UserError
 from mintime.sweep import expand, load_sweep, read_index, run_sweep
+from tests.helpers import one_line_error, read_rows, spawn, tree_digest, wait_for
 
 # Tiny runs: a few hundred steps, small networks, a large goal region (many task episodes).
 BASE = {"env": "dot-reacher-easy", "env_kwargs": {"pos_tolerance": 0.5, "vel_tolerance": 0.3},
@@ -36,31 +32,8 @@ def sweep(*args: str) -> int:
     return main(["sweep", *args])
 
 
-def tree_digest(folder: Path) -> dict[str, str]:
-    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(folder.rglob("*")) if p.is_file()}
-
-
 def statuses(out: Path) -> dict[str, str]:
     return {row["name"]: row["status"] for row in read_index(out)}
-
-
-def read_rows(path: Path) -> list[dict[str, str]]:
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
-
-
-def _spawn_sweep(*args: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "mintime", "sweep", *args, "--quiet"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-
-
-def _wait_for(predicate, process: subprocess.Popen, timeout: float = 120.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        assert process.poll() is None, "the sweep ended first: " + process.stderr.read()
-        assert time.monotonic() < deadline, "timed out waiting"
-        time.sleep(0.02)
 
 
 # -- expansion ----------------------------------------------------------------------------
@@ -138,8 +111,7 @@ def test_bad_sweep_files_are_one_line_and_exit_2(tmp_path, capsys, text, message
     spec.write_text(text)
     out = tmp_path / "out"
     assert sweep(str(spec), "--out", str(out)) == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and message in err, err
+    assert message in one_line_error(capsys)
     assert not out.exists()
 
 
@@ -155,8 +127,7 @@ def test_bad_sweep_files_are_one_line_and_exit_2(tmp_path, capsys, text, message
 def test_bad_flags_are_one_line_and_exit_2(tmp_path, capsys, args, message):
     spec = write_spec(tmp_path / "s.yaml", {"seed": [0]})
     assert sweep(str(spec), "--out", str(tmp_path / "out"), *args) == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and message in err, err
+    assert message in one_line_error(capsys)
     assert not (tmp_path / "out").exists()
     assert sweep(str(tmp_path / "missing.yaml")) == 2
     assert "sweep file not found" in capsys.readouterr().err
@@ -212,8 +183,7 @@ def test_a_different_spec_or_a_foreign_directory_is_refused(local_sweep, tmp_pat
     before = tree_digest(out)
     other = write_spec(tmp_path / "other.yaml", {**GRID, "seed": [0, 1]})
     assert sweep(str(other), "--out", str(out)) == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "holds a different sweep" in err
+    assert "holds a different sweep" in one_line_error(capsys)
     assert tree_digest(out) == before
     foreign = tmp_path / "foreign"
     foreign.mkdir()
@@ -268,9 +238,10 @@ def test_interrupted_sweep_resumes_skipping_done_runs(tmp_path):
     spec = write_spec(tmp_path / "s.yaml", {"steps": [300, 3000]}, checkpoint_every=100)
     out = tmp_path / "out"
     short, long = out / "runs" / "steps=300", out / "runs" / "steps=3000"
-    process = _spawn_sweep(str(spec), "--out", str(out), "--workers", "1")
-    _wait_for(lambda: (short / "summary.json").is_file()
-              and any((long / "checkpoints").glob("*.sha256")), process)
+    process = spawn("sweep", str(spec), "--out", str(out), "--workers", "1", "--quiet",
+                    stdout=True)
+    wait_for(lambda: (short / "summary.json").is_file()
+             and any((long / "checkpoints").glob("*.sha256")), process=process)
     process.send_signal(signal.SIGINT)
     assert process.wait(timeout=120) == 128 + signal.SIGINT, process.stderr.read()
     assert "stopped by SIGINT" in process.stdout.read()
@@ -300,7 +271,8 @@ def test_interrupted_sweep_resumes_skipping_done_runs(tmp_path):
 def test_ray_backend_runs_a_sweep_on_a_local_ray_instance(tmp_path):
     spec = write_spec(tmp_path / "s.yaml", {"seed": [0, 1]}, threads=1)
     out = tmp_path / "out"
-    process = _spawn_sweep(str(spec), "--out", str(out), "--backend", "ray", "--workers", "2")
+    process = spawn("sweep", str(spec), "--out", str(out), "--backend", "ray", "--workers", "2",
+                    "--quiet", stdout=True)
     stdout, stderr = process.communicate(timeout=300)
     assert process.returncode == 0, stderr
     assert "2 runs: 2 done" in stdout
