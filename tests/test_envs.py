@@ -14,6 +14,7 @@ import mintime
 from mintime.envs.dm_control_tasks import BallInCupEnv, ReacherEnv
 from mintime.errors import UserError
 from mintime.registry import ROBOT_ENV_IDS
+from tests.helpers import random_actions
 
 # The pixel tasks (Dict observations, rendering) have their own tests in tests/test_visual.py.
 PIXEL_ENV_IDS = ("visual-reacher-easy", "visual-reacher-hard", "visual-ball-in-cup",
@@ -22,10 +23,6 @@ PIXEL_ENV_IDS = ("visual-reacher-easy", "visual-reacher-hard", "visual-ball-in-c
 ENV_IDS = [env_id for env_id in mintime.ENVS
            if env_id not in PIXEL_ENV_IDS and env_id not in ROBOT_ENV_IDS]
 FORMULATIONS = ["min-time", "guiding", "contact"]
-
-
-def random_actions(n: int, dim: int = 2, seed: int = 0) -> np.ndarray:
-    return np.random.default_rng(seed).uniform(-1, 1, size=(n, dim)).astype(np.float32)
 
 
 def rollout(env, actions, seed):
@@ -149,7 +146,7 @@ def test_reacher_velocity_tolerance_defaults_follow_formulation():
     assert mintime.make("reacher-hard", formulation="guiding").unwrapped.velocity_tolerance is None
     env = mintime.make("reacher-easy", velocity_tolerance=None)
     assert env.unwrapped.velocity_tolerance is None
-    with pytest.raises(ValueError, match="velocity_tolerance"):
+    with pytest.raises(UserError, match="velocity_tolerance"):
         mintime.make("reacher-easy", velocity_tolerance=-1.0)
 
 
