@@ -47,7 +47,7 @@ def wait_for(predicate: Callable[[], bool], timeout: float = 120.0, what: str = 
                                  f"{process.stderr.read() if process.stderr else ''}")
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out waiting{' for ' + what if what else ''}")
-        time.sleep(0.01)
+        time.sleep(0.02)
     return True
 
 

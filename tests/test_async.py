@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import csv
 import json
 from pathlib import Path
 
@@ -12,15 +11,11 @@ import torch
 
 from mintime.cli import main
 from mintime.loops.learner_process import SharedPolicy
+from tests import helpers
+from tests.helpers import initial_policy_returns, one_line_error, read_rows, spawn, wait_for
 
-FAST = ["--env", "dot-reacher-easy", "--env-kwargs", "pos_tolerance:0.5", "vel_tolerance:0.3",
-        "--time-limit", "20", "--hidden", "16,16", "--warmup", "100", "--batch-size", "32",
-        "--threads", "1", "--learner-threads", "1", "--quiet"]
-
-
-def read_rows(path: Path) -> list[dict[str, str]]:
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
+# The shared fast run with a one-thread learner process.
+FAST = [*helpers.FAST, "--learner-threads", "1"]
 
 
 def test_shared_policy_copies_only_new_complete_versions():
@@ -112,8 +107,7 @@ def test_eval_mode_acts_with_a_snapshot_and_learns_nothing(async_run, tmp_path):
 def test_bad_mode_input_is_one_line_and_exit_2(tmp_path, capsys, args, message):
     run = tmp_path / "r"
     assert main(["train", *FAST, *args, "--run-dir", str(run)]) == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and message in err
+    assert message in one_line_error(capsys)
     assert not run.exists()
 
 
@@ -130,7 +124,6 @@ def test_sigterm_checkpoints_the_learner_and_the_run_resumes(tmp_path):
     import signal
 
     import mintime.rundir as rundir
-    from tests.processes import spawn, wait_for
 
     run = tmp_path / "r"
     process = spawn("train", *FAST, "--mode", "async", "--steps", "1000000",
@@ -154,24 +147,12 @@ def test_sigterm_checkpoints_the_learner_and_the_run_resumes(tmp_path):
 def test_async_sac_learns_minimum_time_dot_reacher(tmp_path):
     """Async SAC at 250 Hz (dt 4 ms) improves clearly over the initial policy: the same
     budget and threshold as the synchronous learning test (about 35 s)."""
-    import mintime
-
     run = tmp_path / "learn"
     assert main(["train", "--env", "dot-reacher-easy", "--time-limit", "50", "--hidden",
                  "64,64", "--steps", "12000", "--threads", "1", "--learner-threads", "1",
                  "--quiet", "--seed", "0", "--mode", "async", "--realtime", "--dt", "0.004",
                  "--run-dir", str(run)]) == 0
-    env = mintime.make("dot-reacher-easy", time_limit=50, reset_penalty=20, seed=1)
-    env.reset()
-    rng = np.random.default_rng(1)
-    initial, step = [], 0
-    while step < 12000:
-        _, _, terminated, truncated, info = env.step(np.tanh(rng.standard_normal(2)))
-        step += 1 + 20 * info["timeout"]
-        if terminated:
-            initial.append(info["task_episode"]["return"])
-        if terminated or truncated:
-            env.reset()
+    initial = initial_policy_returns(steps=12000, time_limit=50, reset_penalty=20, seed=1)
     learned = [float(r["return"]) for r in read_rows(run / "episodes.csv")][-20:]
     summary = json.loads((run / "summary.json").read_text())
     assert summary["updates"] > 1000

@@ -14,7 +14,6 @@ processes on loopback sockets (the transport itself is tested in test_transport.
 
 from __future__ import annotations
 
-import csv
 import json
 import signal
 import threading
@@ -26,17 +25,9 @@ import torch
 import zmq
 
 from mintime.remote import wire
-from tests.processes import finish, free_port, spawn, wait_for
+from tests.helpers import FAST, finish, free_port, read_rows, spawn, wait_for, without_clock
 
 TOKEN = "test-token"
-FAST = ["--env", "dot-reacher-easy", "--env-kwargs", "pos_tolerance:0.5", "vel_tolerance:0.3",
-        "--time-limit", "20", "--hidden", "16,16", "--warmup", "100", "--batch-size", "32",
-        "--threads", "1", "--quiet"]
-
-
-def rows(path: Path) -> list[dict[str, str]]:
-    with path.open() as f:
-        return list(csv.DictReader(f))
 
 
 def read_json(path: Path) -> dict:
@@ -97,7 +88,7 @@ def test_learner_killed_and_resumed_loses_and_repeats_nothing(tmp_path):
     obs, next_obs = buffer["obs"].numpy(), buffer["next_obs"].numpy()
     assert len(obs) == sent["transitions_sent"]
     breaks = int((~np.all(np.isclose(next_obs[:-1], obs[1:]), axis=1)).sum())
-    episodes = rows(robot_dir / "episodes.csv")
+    episodes = read_rows(robot_dir / "episodes.csv")
     resets = (len(episodes) + sum(int(e["timeouts"]) for e in episodes)
               + sent["open_episode"]["timeouts"])
     # (no break after the last transition: it ended a sub-episode if the open one has no steps
@@ -195,8 +186,7 @@ def test_remote_env_gives_the_local_episodes_before_learning(tmp_path):
         assert finish(server)[0] == 0
 
     def episodes(name: str) -> list[dict[str, str]]:
-        return [{k: v for k, v in r.items() if k != "wall_time"}
-                for r in rows(tmp_path / name / "episodes.csv")]
+        return without_clock(read_rows(tmp_path / name / "episodes.csv"))
 
     assert episodes("remote") and episodes("remote") == episodes("local")
 
@@ -260,6 +250,7 @@ def test_a_diverging_learner_exits_1_naming_the_step_and_keeps_its_checkpoint(tm
     good checkpoint kept). An absurd critic step size in the robot's hello (as the sweep's
     failure test uses) passes the config's checks and diverges within a few updates."""
     import mintime
+    from mintime.agents.configs import SACConfig
     from mintime.config import TrainConfig
     from mintime.remote import RobotEndpoint
     from mintime.remote.payloads import robot_hello, transition_arrays
@@ -268,8 +259,8 @@ def test_a_diverging_learner_exits_1_naming_the_step_and_keeps_its_checkpoint(tm
     learner_dir = tmp_path / "learner"
     serve = spawn("learner", "--listen", address, "--token", TOKEN, "--run-dir",
                   str(learner_dir), "--checkpoint-every", "50", "--quiet")
-    config = TrainConfig(env="dot-reacher-easy", hidden=(16, 16), warmup=100, batch_size=32,
-                         critic_lr=1e30, threads=1)
+    config = TrainConfig(env="dot-reacher-easy", sac=SACConfig(hidden=(16, 16), critic_lr=1e30),
+                         warmup=100, batch_size=32, threads=1)
     env = mintime.make("dot-reacher-easy", time_limit=20)
     rng = np.random.default_rng(0)
     robot = RobotEndpoint.connect(address, TOKEN,
