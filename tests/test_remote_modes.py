@@ -251,7 +251,6 @@ def test_a_diverging_learner_exits_1_naming_the_step_and_keeps_its_checkpoint(tm
     good checkpoint kept). An absurd critic step size in the robot's hello (as the sweep's
     failure test uses) passes the config's checks and diverges within a few updates."""
     import mintime
-    from mintime.agents.configs import SACConfig
     from mintime.config import TrainConfig
     from mintime.remote import RobotEndpoint
     from mintime.remote.payloads import robot_hello, transition_arrays
