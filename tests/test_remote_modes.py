@@ -280,6 +280,9 @@ def test_a_diverging_learner_exits_1_naming_the_step_and_keeps_its_checkpoint(tm
         send(100)
         wait_for(lambda: robot.poll(0.01) is None and serve.poll() is not None,
                  what="the learner to stop")
+    except BaseException:
+        serve.kill()  # a failed wait leaves no learner behind
+        raise
     finally:
         robot.close()
         env.close()
