@@ -101,8 +101,7 @@ def make_env(config: TrainConfig, token: str | None, seed: int) -> Any:
         if not token:
             raise UserError("--mode remote needs --token SECRET (or MINTIME_TOKEN)")
         return make_remote(config, token, seed)
-    return make(config.env, formulation=config.formulation, seed=seed,
-                        **config.env_options())
+    return make(config.env, formulation=config.formulation, seed=seed, **config.env_options())
 
 
 def load_policy(path: str | None) -> Any:

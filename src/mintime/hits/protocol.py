@@ -197,7 +197,7 @@ def count_hits(
     env_kwargs = dict(env_kwargs or {})
     start = time.perf_counter()
     env = make(env_id, formulation="min-time", time_limit=time_limits[0],
-                       reset_penalty=reset_penalty, **env_kwargs).unwrapped  # checks options
+               reset_penalty=reset_penalty, **env_kwargs).unwrapped  # checks options
     has_fast = has_fast_path(env)
     if fast and not has_fast:
         raise UserError(f"{env_id} has no fast path (only the MuJoCo tasks have one)")
@@ -267,7 +267,7 @@ def count_one(
     from mintime.registry import make
 
     env = make(env_id, formulation="min-time", time_limit=time_limit,
-                       reset_penalty=reset_penalty, seed=seed, **(env_kwargs or {}))
+               reset_penalty=reset_penalty, seed=seed, **(env_kwargs or {}))
     space = env.action_space
     actions = ActionStream(policy, seed, space.low, space.high)
     account = env.account  # the formulation's own: its `steps` is the budget used
