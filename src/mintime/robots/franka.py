@@ -66,6 +66,8 @@ from mintime.errors import UserError
 from mintime.robots.device import RobotState, check_velocity
 from mintime.robots.franka_sim import BeanBag, SimulatedPanda
 from mintime.robots.safety import WorkspaceBox
+from mintime.robots.sim_host import is_address
+from mintime.robots.sim_scene import HostedTarget, hosted_world
 from mintime.robots.task import RobotTask, TaskOptions
 from mintime.robots.ur5 import arm_task, braking_limits, worst_on_path
 from mintime.runtime import one_line
@@ -321,12 +323,15 @@ def make(**options: Any) -> RobotTask:
     from mintime.envs.visual import image_size_option
 
     size = image_size_option(o["image_size"])
-    world = SimulatedPanda(HOME, cycle=cycle, image_size=size) if sim else None
+    world: Any = SimulatedPanda(HOME, cycle=cycle, image_size=size) if sim else None
+    if is_address(o.robot):
+        world = hosted_world(o.robot, "Franka Panda")
     device = FrankaDevice(o.robot,
                           connect_sdk=simulated_sdk(world) if world is not None else None,
                           speed_max=o["speed_max"], acceleration=o["acceleration"],
                           cycle=cycle, auto_recover=auto_recover)
     box = np.add(WORKSPACE_LOW, BOX_MARGIN), np.subtract(WORKSPACE_HIGH, BOX_MARGIN)
-    target = BagTarget(world.bag) if world is not None else PromptTarget()
+    target = (BagTarget(world.bag) if sim else HostedTarget(world) if world is not None
+              else PromptTarget())
     return arm_task(o, device, world, size, box if o["workspace"] else None, target)
 

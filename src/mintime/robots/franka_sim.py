@@ -10,10 +10,24 @@ joint-velocity controller (``IntegratedVelocity``) tracks its command exactly; a
 Panda's hardware limits makes a reflex (``robot_mode`` kReflex, ``current_errors`` set).
 ``move_to_joint_position`` blocks for its duration.
 
-Every velocity command advances the simulated clock by one command cycle (`cycle` seconds, the
-task's ``dt / action_repeat``), and blocking motions advance it by their duration: runs are
-deterministic and faster than real time. Nothing here imports an SDK; with ``robot="sim"`` the
-driver runs its real code path against this model.
+With ``clock="step"`` (the default, ``robot="sim"``) every velocity command advances the
+simulated clock by one command cycle (`cycle` seconds, the task's ``dt / action_repeat``), and
+blocking motions advance it by their duration: runs are deterministic and faster than real
+time. With ``clock="wall"`` (hosted by `mintime.robots.sim_host` for the kill tests, the task
+in another process) the running controller's velocity is integrated on the wall clock
+(`tick(now)`), and ``move_to_joint_position`` goes to its target at once. Nothing here imports
+an SDK; with ``robot="sim"`` the driver runs its real code path against this model.
+
+**Lost command packets** (libfranka: the 1 kHz real-time loop runs in the client's process,
+inside panda-py's controller thread; when the robot's controller gets no command packets it
+stops the motion with a ``communication_constraints_violation`` reflex within a few
+milliseconds): hosted, the connection over which the controller was started stands for that
+packet stream; when it closes (the client process exited or was killed: the kernel closes its
+sockets) the world makes that reflex at once (`disconnected`: the joints stop, the mode is
+kReflex). `stopped_at` is the world-clock time (``time.monotonic()`` hosted) at which the joints
+last came to rest (None while moving). A hung client whose process lives on is not modelled
+here: its panda-py loop would go on sending the last target (the in-process `SafeDevice`
+watchdog covers a hung policy).
 
 Test hooks: ``SimulatedPanda.inject_reflex()``; the world records the SDK calls it got in
 `calls` (name, args). Tested through the driver (tests/test_robot_arms.py;
@@ -23,12 +37,14 @@ docs/robots/franka.md gives the random-policy hits).
 from __future__ import annotations
 
 import math
+import time
 import types
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from mintime.robots.sim_host import current_connection
 from mintime.robots.sim_scene import CallRecorder, PinholeCamera, paint, rot_z
 
 #: Franka's modified DH parameters of the Panda (joints 1-7 and the flange), metres and rad.
@@ -135,9 +151,18 @@ class SimulatedPanda(CallRecorder):
     panda-python fakes. `cycle`: simulated seconds per `set_control` call."""
 
     def __init__(self, start: Any, cycle: float = 0.04, image_size: tuple[int, int] = (90, 160),
-                 hfov: float = math.radians(70.0), bag: BeanBag | None = None) -> None:
+                 hfov: float = math.radians(70.0), bag: BeanBag | None = None,
+                 clock: str = "step") -> None:
         super().__init__()
+        if clock not in ("step", "wall"):
+            raise ValueError(f"clock must be 'step' or 'wall', got {clock!r}")
+        self.clock = clock
         self.cycle = float(cycle)
+        self.stopped_at: float | None = None
+        #: The connection (sim_host) that started the running controller: its packet stream.
+        self.owner: int | None = None
+        self._wall: float | None = None
+        self._segment_end: float | None = None
         self.q = np.asarray(start, dtype=np.float64).copy()
         self.dq = np.zeros(7)
         self.time = 0.0
@@ -149,9 +174,46 @@ class SimulatedPanda(CallRecorder):
         self.bag = bag if bag is not None else BeanBag()
         self._image_cache: tuple[Any, np.ndarray] | None = None
 
+    def now(self) -> float:
+        """The world's clock: simulated seconds (step); wall: ``time.monotonic()``, or inside
+        `tick` the end of the stretch being integrated."""
+        if self.clock == "wall":
+            return self._segment_end if self._segment_end is not None else time.monotonic()
+        return self.time
+
+    def tick(self, now: float) -> None:
+        """Wall clock: integrate the running controller's velocity up to `now`."""
+        if self._wall is None or now <= self._wall:
+            self._wall = now if self._wall is None else self._wall
+            return
+        duration, self._wall = now - self._wall, now
+        self._segment_end = now
+        try:
+            if self.controller is not None and self.controller.running:
+                self.advance(self.controller.velocity, duration)
+            else:
+                self.time += duration
+        finally:
+            self._segment_end = None
+
+    def disconnected(self, connection: int) -> None:
+        """A client connection closed: if it ran the controller, its command packets stop and
+        the robot makes libfranka's communication_constraints_violation reflex now."""
+        self.record("connection lost", connection)
+        if self.controller is not None and self.owner == connection:
+            if self.clock == "wall":
+                self.tick(time.monotonic())
+            self.inject_reflex("communication_constraints_violation")
+
+    def _rest(self) -> None:
+        moving = bool(np.any(self.dq != 0.0))
+        self.dq[:] = 0.0
+        if moving or self.stopped_at is None:
+            self.stopped_at = self.now()
+
     def advance(self, velocity: np.ndarray, duration: float) -> None:
         if self.mode == RobotMode.kReflex or self.errors:
-            self.dq[:] = 0.0
+            self._rest()
             self.time += duration
             return
         q = self.q + velocity * duration
@@ -162,16 +224,35 @@ class SimulatedPanda(CallRecorder):
         self.q = q
         self.dq = velocity.copy()
         self.time += duration
+        if np.any(self.dq != 0.0):
+            self.stopped_at = None
+        else:
+            self._rest()
 
     def inject_reflex(self, error: str = "cartesian_reflex") -> None:
         """A reflex (a collision, a limit): the controller stops, the mode is kReflex."""
         self.record("reflex", error)
         self.mode = RobotMode.kReflex
         self.errors = SimulatedErrors([error])
-        self.dq[:] = 0.0
+        self._rest()
         if self.controller is not None:
             self.controller.running = False
         self.controller = None
+
+    def draw_target(self, rng: np.random.Generator) -> None:
+        self.bag.draw(rng)
+
+    def draw_target_seeded(self, seed: int) -> None:
+        """`draw_target` from a generator seeded with `seed` (a hosted world's target)."""
+        self.draw_target(np.random.default_rng(int(seed)))
+
+    def target_state(self) -> tuple[tuple[float, float], float]:
+        return self.bag.centre, self.bag.angle
+
+    def set_target_state(self, state: Any) -> None:
+        centre, angle = state
+        self.bag.centre = (float(centre[0]), float(centre[1]))
+        self.bag.angle = float(angle)
 
     def camera_pose(self, q: Any) -> tuple[np.ndarray, np.ndarray]:
         pose = panda_fk(q)
@@ -236,6 +317,8 @@ class SimulatedIntegratedVelocity:
         w = self.world
         self.velocity = np.asarray(velocity, dtype=np.float64).reshape(7).copy()
         w.record("set_control", self.velocity.tolist())
+        if w.clock == "wall":
+            return  # the tick integrates it
         if self.running and w.controller is self:
             w.advance(self.velocity, w.cycle)
         else:
@@ -280,6 +363,7 @@ class SimulatedPandaArm:
         controller.running = True
         controller.started = w.time
         w.controller = controller
+        w.owner = current_connection()
         w.mode = RobotMode.kMove
 
     def stop_controller(self) -> None:
@@ -288,7 +372,7 @@ class SimulatedPandaArm:
         if w.controller is not None:
             w.controller.running = False
         w.controller = None
-        w.dq[:] = 0.0
+        w._rest()
         if w.mode == RobotMode.kMove:
             w.mode = RobotMode.kIdle
 
@@ -306,9 +390,10 @@ class SimulatedPandaArm:
             raise RuntimeError("libfranka: motion aborted by reflex")
         self.stop_controller()
         q = np.clip(np.asarray(positions, dtype=np.float64), PANDA_LOWER, PANDA_UPPER)
-        w.time += float(np.max(np.abs(q - w.q))) / (2.62 * speed_factor) + 0.2
+        if w.clock == "step":
+            w.time += float(np.max(np.abs(q - w.q))) / (2.62 * speed_factor) + 0.2
         w.q = q
-        w.dq[:] = 0.0
+        w._rest()
         w.mode = RobotMode.kIdle
         return True
 

@@ -1,7 +1,8 @@
 """What the simulated robots (`ur5_sim`, `franka_sim`, `vector_sim`) share: a pinhole camera
 cast against planes (square pixels, NumPy only, a few hundred microseconds for a 90 x 160
-image), the image of a labelled scene, a rotation, and the record of the SDK calls a simulated
-robot got (for tests).
+image), the image of a labelled scene, a rotation, the record of the SDK calls a simulated
+robot got (for tests), and a task's view of a world hosted by `mintime.robots.sim_host`
+(`hosted_world`, `HostedTarget`).
 """
 
 from __future__ import annotations
@@ -10,6 +11,10 @@ import math
 from typing import Any
 
 import numpy as np
+
+from mintime.errors import UserError
+from mintime.robots import sim_host
+from mintime.runtime import one_line
 
 
 class PinholeCamera:
@@ -69,3 +74,30 @@ class CallRecorder:
 
     def called(self, name: str) -> int:
         return sum(1 for n, _ in self.calls if n == name)
+
+
+def hosted_world(address: str, robot: str) -> sim_host.Remote:
+    """The simulated world served at `address` (``simhost://HOST:PORT``), or a UserError."""
+    try:
+        return sim_host.connect(address)
+    except (OSError, ValueError) as error:
+        raise UserError(f"cannot reach the simulated {robot} at {address}: "
+                        f"{one_line(error)}") from None
+
+
+class HostedTarget:
+    """The target of a hosted world: `draw(rng)` draws it on the host from a seed taken from
+    `rng` (a generator cannot cross the socket); its state is the world's
+    (``target_state`` / ``set_target_state``)."""
+
+    def __init__(self, world: sim_host.Remote) -> None:
+        self.world = world
+
+    def draw(self, rng: np.random.Generator) -> None:
+        self.world.draw_target_seeded(int(rng.integers(2**62)))
+
+    def get_state(self) -> Any:
+        return self.world.target_state()
+
+    def set_state(self, state: Any) -> None:
+        self.world.set_target_state(state)

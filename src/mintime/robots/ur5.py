@@ -33,9 +33,21 @@ setup "Visual-UR5-min-time"):
   program makes `unsafe` fire, so `RobotTask.step` stops the arm and raises `RobotSafetyStop`.
   `reset` after a protective stop unlocks it through the dashboard server only when
   `auto_unlock` (default: only the simulated robot); a real robot wants a person to look first.
+- **The controller's own timeout** (the arm stops when the policy process dies): the driver
+  sets ur_rtde's RTDE watchdog (``setWatchdog(1 / (WATCHDOG_CYCLES * cycle))``) before the
+  first ``speedJ`` of an episode and kicks it (``kickWatchdog``) with every command, so the
+  control script on the controller halts the arm within 2 command cycles of the last command
+  however the process ends (SIGKILL included). ``speedJ``'s `time` argument is no timeout
+  (only how long the controller runs the command before the call returns; ur_rtde's script
+  keeps executing the last one), so it stays 0. The watchdog cannot be paused, and a blocking
+  ``moveJ`` sends no kicks: `reset` re-uploads the control script (which clears the watchdog)
+  when one was set, and the next command sets it again. A halted script makes `unsafe` fire.
+  Tested by SIGKILL against the simulator hosted outside the task (tests/test_robot_kill.py).
 
 ``robot="sim"`` (the default) gives the driver `SimulatedUR5`'s ur_rtde fakes
-(`mintime.robots.ur5_sim`): the same `UR5Device` code runs, speedJ calls included. Any other
+(`mintime.robots.ur5_sim`): the same `UR5Device` code runs, speedJ calls included.
+``robot="simhost://127.0.0.1:PORT"``: the same fakes of a `SimulatedUR5` served by a
+`mintime.robots.sim_host.SimHost` in another process, on the wall clock. Any other
 value is the robot's IP address; ur_rtde is imported then (``pip install mintime[ur5]``).
 With a real robot the target is drawn by `ScreenTarget` (a full-screen matplotlib window on the
 monitor, as ReLoD's MonitorTarget) and the camera is an OpenCV source (``camera=0``, a
@@ -63,6 +75,8 @@ from mintime.errors import UserError
 from mintime.robots.camera import make_camera
 from mintime.robots.device import RobotState, check_velocity
 from mintime.robots.safety import WATCHDOG_CYCLES, SafeDevice, SafetyLimits, WorkspaceBox
+from mintime.robots.sim_host import is_address
+from mintime.robots.sim_scene import HostedTarget, hosted_world
 from mintime.robots.task import MaskGoalTest, RobotTask, TaskOptions
 from mintime.robots.ur5_sim import SimulatedUR5
 from mintime.runtime import one_line
@@ -235,6 +249,8 @@ class UR5Device:
         self.workspace: WorkspaceBox | None = None
         self._unlocks: list[float] = []
         self._closed = False
+        #: Whether the running control script has the RTDE watchdog set.
+        self.watchdog_set = False
 
     # -- the Device interface --------------------------------------------------------------------
     def connect(self) -> None:
@@ -243,6 +259,7 @@ class UR5Device:
         sdk = self._connect_sdk(self.address)
         self.control, self.receive, self.dashboard = sdk.control, sdk.receive, sdk.dashboard
         self._closed = False
+        self.watchdog_set = False
 
     def _q(self) -> np.ndarray:
         return np.asarray(self.receive.getActualQ(), dtype=np.float64)
@@ -269,8 +286,13 @@ class UR5Device:
         return full
 
     def command(self, velocity: np.ndarray) -> None:
+        """speedJ, after kicking the controller's watchdog (set first when it is not)."""
         v = check_velocity(self, velocity)
         full = self.full_command(v, self._q())
+        if not self.watchdog_set:
+            self.watchdog_set = bool(self.control.setWatchdog(
+                1.0 / (WATCHDOG_CYCLES * self.cycle)))
+        self.control.kickWatchdog()
         if not self.control.speedJ(full.tolist(), self.acceleration, 0.0):
             self.failed_commands += 1  # protective stop, program stopped: `unsafe` reports it
 
@@ -282,7 +304,8 @@ class UR5Device:
 
     def reset(self, rng: np.random.Generator) -> None:
         """Unlock a protective stop (only with `auto_unlock`), restart the control script if
-        it stopped, then moveJ to the home posture (blocking)."""
+        it stopped or has the watchdog set (a blocking moveJ sends no kicks), then moveJ to
+        the home posture (blocking)."""
         self.stop()
         if self.receive.isProtectiveStopped():
             if not self.auto_unlock or self.dashboard is None:
@@ -295,8 +318,11 @@ class UR5Device:
                                 f"{UNLOCK_WINDOW:.0f} s; check the set-up")
             self.dashboard.closeSafetyPopup()
             self.dashboard.unlockProtectiveStop()
+        if self.watchdog_set and self.control.isProgramRunning():
+            self.control.stopScript()
         if not self.control.isProgramRunning():
             self.control.reuploadScript()
+        self.watchdog_set = False
         if not self.control.moveJ(self.home.tolist(), RESET_SPEED, RESET_ACCELERATION, False):
             raise RuntimeError("UR5: moveJ to the home posture failed")
 
@@ -417,13 +443,16 @@ def make(**options: Any) -> RobotTask:
     from mintime.envs.visual import image_size_option
 
     size = image_size_option(o["image_size"])
-    world = SimulatedUR5(HOME, cycle=cycle, image_size=size) if sim else None
+    world: Any = SimulatedUR5(HOME, cycle=cycle, image_size=size) if sim else None
+    if is_address(o.robot):
+        world = hosted_world(o.robot, "UR5")
     device = UR5Device(o.robot,
                        connect_sdk=simulated_sdk(world) if world is not None else None,
                        speed_max=o["speed_max"], acceleration=o["acceleration"], cycle=cycle,
                        auto_unlock=auto_unlock)
     box = np.add(WORKSPACE_LOW, BOX_MARGIN), np.subtract(WORKSPACE_HIGH, BOX_MARGIN)
-    target = SimTarget(world) if world is not None else ScreenTarget()
+    target = (SimTarget(world) if sim else HostedTarget(world) if world is not None
+              else ScreenTarget())
     return arm_task(o, device, world, size, box if o["workspace"] else None, target)
 
 

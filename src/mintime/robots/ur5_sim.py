@@ -11,10 +11,29 @@ canvas, 20 units of margin). ``speedJ`` ramps the joint velocities to the comman
 acceleration (leading axis), as the controller does; a tool that reaches the monitor, or a
 joint past the UR5's +-2 pi range, makes a protective stop. ``moveJ`` blocks for its duration.
 
-Every velocity command advances the simulated clock by one command cycle (`cycle` seconds, the
-task's ``dt / action_repeat``), and blocking motions advance it by their duration: runs are
-deterministic and faster than real time. Nothing here imports an SDK; with ``robot="sim"`` the
-driver runs its real code path against this model.
+With ``clock="step"`` (the default, ``robot="sim"``) every velocity command advances the
+simulated clock by one command cycle (`cycle` seconds, the task's ``dt / action_repeat``), and
+blocking motions advance it by their duration: runs are deterministic and faster than real
+time. With ``clock="wall"`` (hosted by `mintime.robots.sim_host` for the kill tests, the task
+in another process) the arm moves on the wall clock: `tick(now)` integrates it up to
+``time.monotonic()``, commands only set the target, and ``moveJ`` goes to its target at once
+(the reset is not what is modelled there). Nothing here imports an SDK; with ``robot="sim"``
+the driver runs its real code path against this model.
+
+**The RTDE watchdog** (ur_rtde's ``setWatchdog(min_frequency)`` / ``kickWatchdog()``: "the
+default action taken is to shutdown the control, if the watchdog is not kicked with the minimum
+frequency"): once set, the control script halts when no kick came within ``1 /
+min_frequency`` seconds of the last one: the joints stop at that deadline (`halted_at`, the
+deadline on the world's clock: ``time.monotonic()`` in wall mode, however late the tick that
+finds it runs) and ``isProgramRunning()`` is false; a re-uploaded script has no watchdog until
+it is set again. Without a watchdog the control script keeps executing the last ``speedJ``
+(the registers keep their last values; ``speedJ``'s `time` argument is only how long the
+controller runs the command before the call returns): a lost connection (`disconnected`, or the
+client process killed) changes nothing and the arm keeps moving, as the real controller would.
+`stopped_at` is the world-clock time at which the joints last came to rest (None while moving).
+
+One concept, one module (a little over 500 lines): the UR5's model and the three ur_rtde
+interfaces over it share its state and clock and are not used apart.
 
 Test hooks: ``SimulatedRTDEControl.triggerProtectiveStop`` (the SDK's own); the world records
 the SDK calls it got in `calls` (name, args). Tested through the driver
@@ -24,6 +43,7 @@ the SDK calls it got in `calls` (name, args). Tested through the driver
 from __future__ import annotations
 
 import math
+import time
 import types
 from dataclasses import dataclass
 from typing import Any
@@ -109,9 +129,20 @@ class SimulatedUR5(CallRecorder):
     """
 
     def __init__(self, home: Any, cycle: float = 0.04, image_size: tuple[int, int] = (90, 160),
-                 hfov: float = math.radians(70.0), monitor_distance: float = 0.47) -> None:
+                 hfov: float = math.radians(70.0), monitor_distance: float = 0.47,
+                 clock: str = "step") -> None:
         super().__init__()
+        if clock not in ("step", "wall"):
+            raise ValueError(f"clock must be 'step' or 'wall', got {clock!r}")
+        self.clock = clock
         self.cycle = float(cycle)
+        #: The RTDE watchdog's timeout (s; None: not set) and its last kick (world clock).
+        self.watchdog_timeout: float | None = None
+        self.last_kick = 0.0
+        self.halted_at: float | None = None
+        self.stopped_at: float | None = None
+        self._wall: float | None = None
+        self._segment_end: float | None = None
         self.home = np.asarray(home, dtype=np.float64).copy()
         self.q = self.home.copy()
         self.qd = np.zeros(6)
@@ -139,11 +170,68 @@ class SimulatedUR5(CallRecorder):
         position = flange[:3, 3] + flange[:3, :3] @ UR5_CAMERA_OFFSET
         return position, rotation
 
+    def now(self) -> float:
+        """The world's clock: simulated seconds (step); wall: ``time.monotonic()``, or inside
+        `tick` the end of the stretch being integrated."""
+        if self.clock == "wall":
+            return self._segment_end if self._segment_end is not None else time.monotonic()
+        return self.time
+
+    def tick(self, now: float) -> None:
+        """Wall clock: integrate up to `now` (``time.monotonic()``), halting the control script
+        at the watchdog's deadline when it falls in between (a late tick integrates the
+        stretch piecewise: the halt is at the deadline, however late the tick)."""
+        if self._wall is None:
+            self._wall = now
+            return
+        start = self._wall
+        if now <= start:
+            return
+        try:
+            deadline = self._watchdog_deadline()
+            if deadline is not None and deadline <= now:
+                deadline = max(deadline, start)
+                self._segment_end = deadline
+                self.advance(deadline - start)
+                self._halt(deadline)
+                start = deadline
+            self._segment_end = now
+            self.advance(now - start)
+        finally:
+            self._segment_end = None
+        self._wall = now
+
+    def _watchdog_deadline(self) -> float | None:
+        if self.watchdog_timeout is None or not self.program_running:
+            return None
+        return self.last_kick + self.watchdog_timeout
+
+    def _halt(self, at: float) -> None:
+        """The watchdog fired at `at`: the control script stops, and so do the joints."""
+        self.record("watchdog halt", at)
+        self.program_running = False
+        self.watchdog_timeout = None
+        self.halted_at = at
+        self._rest()
+
+    def _rest(self) -> None:
+        moving = bool(np.any(self.qd != 0.0))
+        self.qd[:] = 0.0
+        self.target_qd[:] = 0.0
+        if moving or self.stopped_at is None:
+            self.stopped_at = self.now()
+
     def advance(self, duration: float) -> None:
         """Integrate `duration` simulated seconds: velocities ramp to the command at
-        `acceleration` (the leading axis's, the others scaled with it), positions follow."""
+        `acceleration` (the leading axis's, the others scaled with it), positions follow. On
+        the step clock a watchdog deadline passed on the way halts the script at its end."""
+        if self.clock == "step":
+            deadline = self._watchdog_deadline()
+            if deadline is not None and deadline < self.time + duration - 1e-12:
+                self._halt(deadline)
         if self.protective_stop or not self.program_running:
-            self.qd[:] = 0.0
+            if np.any(self.qd != 0.0):
+                self._rest()
             self.time += duration
             return
         delta = self.target_qd - self.qd
@@ -151,8 +239,13 @@ class SimulatedUR5(CallRecorder):
         ramp = self.acceleration * duration
         new = self.target_qd.copy() if largest <= ramp else self.qd + delta * (ramp / largest)
         self.q = self.q + 0.5 * (self.qd + new) * duration
+        was_moving = bool(np.any(self.qd != 0.0))
         self.qd = new
         self.time += duration
+        if np.any(new != 0.0):
+            self.stopped_at = None
+        elif was_moving:
+            self.stopped_at = self.now()
         self._check_collisions()
 
     def _check_collisions(self) -> None:
@@ -161,11 +254,25 @@ class SimulatedUR5(CallRecorder):
         beyond = min(position[1], flange[1]) <= self.monitor.plane_y + 0.01
         if beyond or np.any(np.abs(self.q) > UR5_HARDWARE_LIMIT):
             self.protective_stop = True
-            self.qd[:] = 0.0
-            self.target_qd[:] = 0.0
+            self._rest()
 
     def draw_target(self, rng: np.random.Generator) -> None:
         self.target = self.monitor.draw(rng)
+
+    def draw_target_seeded(self, seed: int) -> None:
+        """`draw_target` from a generator seeded with `seed` (a hosted world's target)."""
+        self.draw_target(np.random.default_rng(int(seed)))
+
+    def target_state(self) -> tuple[float, float]:
+        return self.target
+
+    def set_target_state(self, state: Any) -> None:
+        self.target = (float(state[0]), float(state[1]))
+
+    def disconnected(self, connection: int) -> None:
+        """A client's connection closed: the controller carries on (see the module docstring:
+        only the watchdog stops it)."""
+        self.record("connection lost", connection)
 
     def render(self) -> np.ndarray:
         """The wrist camera's RGB image (H, W, 3): wall, monitor bezel, dark screen with a faint
@@ -263,8 +370,26 @@ class SimulatedRTDEControl:
             return False
         w.target_qd = np.asarray(qd, dtype=np.float64).copy()
         w.acceleration = float(acceleration)
-        w.advance(w.cycle)
+        if w.clock == "step":
+            w.advance(w.cycle)
         return True
+
+    def setWatchdog(self, min_frequency: float = 10.0) -> bool:
+        """Enable the RTDE watchdog: the script halts when no kick comes within
+        ``1 / min_frequency`` s (the module docstring); this call counts as a kick."""
+        w = self.world
+        w.record("setWatchdog", min_frequency)
+        if not (w.connected and w.program_running) or not min_frequency > 0:
+            return False
+        w.watchdog_timeout = 1.0 / float(min_frequency)
+        w.last_kick = w.now()
+        return True
+
+    def kickWatchdog(self) -> bool:
+        w = self.world
+        w.record("kickWatchdog")
+        w.last_kick = w.now()
+        return w.connected and w.program_running
 
     def speedStop(self, a: float = 10.0) -> bool:
         """Decelerate to a stop at `a` rad/s^2 (the clock advances by the braking time)."""
@@ -274,9 +399,10 @@ class SimulatedRTDEControl:
         if not (w.connected and w.program_running):
             return False
         w.acceleration = float(a)
-        braking = float(np.max(np.abs(w.qd))) / max(float(a), 1e-9)
-        w.advance(braking)
-        w.qd[:] = 0.0
+        if w.clock == "step":
+            braking = float(np.max(np.abs(w.qd))) / max(float(a), 1e-9)
+            w.advance(braking)
+            w._rest()
         return True
 
     def moveJ(self, q: Any, speed: float = 1.05, acceleration: float = 1.4,
@@ -288,23 +414,24 @@ class SimulatedRTDEControl:
             return False
         q = np.asarray(q, dtype=np.float64)
         distance = float(np.max(np.abs(q - w.q)))
-        w.time += distance / speed + speed / acceleration
+        if w.clock == "step":
+            w.time += distance / speed + speed / acceleration
         w.q = q.copy()
-        w.qd[:] = 0.0
-        w.target_qd[:] = 0.0
+        w._rest()
         return True
 
     def stopScript(self) -> None:
         w = self.world
         w.record("stopScript")
         w.program_running = False
-        w.qd[:] = 0.0
-        w.target_qd[:] = 0.0
+        w.watchdog_timeout = None
+        w._rest()
 
     def reuploadScript(self) -> bool:
         w = self.world
         w.record("reuploadScript")
         w.program_running = w.connected
+        w.watchdog_timeout = None  # a new script: no watchdog until it is set again
         return w.program_running
 
     def disconnect(self) -> None:
@@ -312,8 +439,8 @@ class SimulatedRTDEControl:
         w.record("disconnect")
         w.connected = False
         w.program_running = False
-        w.qd[:] = 0.0
-        w.target_qd[:] = 0.0
+        w.watchdog_timeout = None
+        w._rest()
 
     def reconnect(self) -> bool:
         self.world.record("reconnect")
@@ -331,8 +458,7 @@ class SimulatedRTDEControl:
         w = self.world
         w.record("triggerProtectiveStop")
         w.protective_stop = True
-        w.qd[:] = 0.0
-        w.target_qd[:] = 0.0
+        w._rest()
         return True
 
     def getForwardKinematics(self, q: Any = (), tcp_offset: Any = ()) -> list[float]:

@@ -1,0 +1,110 @@
+"""The arm stops when the process running its task is SIGKILLed (issue 14, physical safety).
+
+Each test hosts the simulated arm outside the task's process (`mintime.robots.sim_host`, threads
+of this test process, the wall clock), runs the task in a child process (``robot=simhost://...``,
+``realtime=True``, a constant joint velocity), waits until the arm moves, SIGKILLs the child and
+then waits (generously: the machine may be busy) until the arm is at rest. The bound is on the
+device's side: the world's `stopped_at`, the ``time.monotonic()`` at which its joints came to
+rest as the simulated controller reckons it (for the UR5: the RTDE watchdog's deadline, the last
+kick plus its timeout; for the Franka: when the host saw the connection close), must lie within
+`WATCHDOG_CYCLES` control periods of the kill. The device model, not the test's speed, decides.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+from mintime.robots.franka import DT as FRANKA_DT
+from mintime.robots.franka import HOME as FRANKA_HOME
+from mintime.robots.franka_sim import SimulatedPanda
+from mintime.robots.safety import WATCHDOG_CYCLES
+from mintime.robots.sim_host import SimHost
+from mintime.robots.ur5 import DT as UR5_DT
+from mintime.robots.ur5 import HOME as UR5_HOME
+from mintime.robots.ur5_sim import SimulatedUR5
+from tests.helpers import wait_for
+
+SMALL = (24, 32)
+#: The child: the task against the hosted arm, in real time, one joint moving at a constant
+#: speed (slow enough to stay clear of the joint limits for many seconds).
+CHILD = """
+import sys
+import numpy as np
+from mintime.robots.{module} import make
+task = make(robot=sys.argv[1], realtime=True, image_size={size}, workspace=False, seed=0)
+task.reset()
+action = np.zeros(task.action_space.shape, dtype=np.float32)
+action[0] = 0.1
+while True:
+    task.step(action)
+"""
+
+
+def _child(module: str, address: str) -> subprocess.Popen:
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    code = CHILD.format(module=module, size=SMALL)
+    return subprocess.Popen([sys.executable, "-c", code, address], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+def _kill_while_moving(host: SimHost, world: object, module: str, velocity: str,
+                       command: str, period: float) -> tuple[float, float]:
+    """Run the task in a child, SIGKILL it while the arm moves (after 5 `command` calls);
+    (the kill's monotonic time, the world's `stopped_at`) once the arm is at rest."""
+    child = _child(module, host.address)
+
+    def moving() -> bool:
+        with host.lock:
+            return (world.called(command) >= 5  # type: ignore[attr-defined]
+                    and bool(np.any(np.abs(getattr(world, velocity)) > 1e-3)))
+    try:
+        wait_for(moving, 120.0, "the arm to move", process=child)
+        with host.lock:  # moving at the kill: the kill happens while the host holds still
+            assert np.any(np.abs(getattr(world, velocity)) > 1e-3)
+            assert world.stopped_at is None  # type: ignore[attr-defined]
+            killed = time.monotonic()
+            os.kill(child.pid, signal.SIGKILL)
+        child.wait(timeout=60)
+        assert child.returncode == -signal.SIGKILL
+
+        def at_rest() -> bool:
+            with host.lock:
+                return (world.stopped_at is not None  # type: ignore[attr-defined]
+                        and not np.any(getattr(world, velocity)))
+        wait_for(at_rest, 10.0 + 50 * period, "the arm to stop after the kill")
+        with host.lock:
+            return killed, float(world.stopped_at)  # type: ignore[attr-defined]
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait()
+        if child.stderr is not None:
+            child.stderr.close()
+
+
+def test_ur5_stops_within_two_cycles_when_the_task_process_is_killed() -> None:
+    world = SimulatedUR5(UR5_HOME, cycle=UR5_DT, image_size=SMALL, clock="wall")
+    with SimHost(world) as host:
+        killed, stopped = _kill_while_moving(host, world, "ur5", "qd", "speedJ", UR5_DT)
+        with host.lock:
+            halted = world.halted_at
+            running = world.program_running
+    # The controller's watchdog halted the script (nothing else stops a killed client's arm).
+    assert halted is not None and not running
+    assert stopped - killed <= WATCHDOG_CYCLES * UR5_DT, (stopped - killed)
+
+
+def test_franka_stops_within_two_cycles_when_the_task_process_is_killed() -> None:
+    world = SimulatedPanda(FRANKA_HOME, cycle=FRANKA_DT, image_size=SMALL, clock="wall")
+    with SimHost(world) as host:
+        killed, stopped = _kill_while_moving(host, world, "franka", "dq", "set_control", FRANKA_DT)
+        with host.lock:
+            errors = list(world.errors.active)
+    assert errors == ["communication_constraints_violation"]
+    assert stopped - killed <= WATCHDOG_CYCLES * FRANKA_DT, (stopped - killed)
