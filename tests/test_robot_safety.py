@@ -276,3 +276,31 @@ def test_close_stops_and_is_idempotent() -> None:
     safe.close()
     assert device.closed == 1 and device.calls[-1] == ("stop", None)
     assert safe.unsafe(safe.read()) is None
+
+
+class _Interrupting:
+    """A number whose conversion to float is interrupted (Ctrl-C while the command is read)."""
+
+    def __float__(self) -> float:
+        raise KeyboardInterrupt
+
+
+def test_every_exception_out_of_command_stops_the_device() -> None:
+    """Issue 14: the conversion and the shape check ran before `command`'s try, so an int too
+    large for a float (OverflowError), a wrong shape or an interrupt left the device moving."""
+    device = RecordingDevice()
+    safe = SafeDevice(device, SafetyLimits(1.0, 10.0, DT), watchdog_cycles=0, dt=DT)
+    safe.command(np.ones(3))
+    assert np.any(device.velocity != 0.0)
+    # An int no float holds is a non-finite entry (as NaN is): made 0, counted, nothing raised.
+    safe.command([10**400, 0.0, 0.0])
+    assert safe.nonfinite == 1 and np.all(np.isfinite(device.commands()[-1]))
+    assert abs(device.commands()[-1][0]) < 1.0  # slowing from 1 (the acceleration limit)
+    for bad, error in (([1.0, 2.0], ValueError), (np.ones((3, 1)), ValueError),
+                       ([_Interrupting()] * 3, KeyboardInterrupt)):
+        safe.command(np.ones(3))
+        assert device.calls[-1][0] == "command" and np.any(device.velocity != 0.0)
+        with pytest.raises(error):
+            safe.command(bad)
+        assert device.calls[-1] == ("stop", None) and np.all(device.velocity == 0.0)
+        assert np.all(safe.previous == 0.0)

@@ -20,7 +20,10 @@
   next command re-arms it.
   `watchdog_stops` counts its stops.
 - Any exception raised by the wrapped device's connect / read / command / reset, including a
-  KeyboardInterrupt arriving during the call, stops the device (best effort) and is re-raised.
+  KeyboardInterrupt arriving during the call, stops the device (best effort) and is re-raised;
+  so does any exception out of `command` itself, however early (a command of the wrong shape
+  is a ValueError after the stop; a value no float holds, such as the int 10**400, counts as
+  non-finite, like NaN).
   `close()` stops the watchdog and closes (so stops) the device; it is idempotent.
 
 Stops go through a lock shared with `command`, so a watchdog stop and a command never
@@ -300,15 +303,17 @@ class SafeDevice:
         return self.state
 
     def command(self, velocity: Any) -> None:
-        """Send the limited command (see the module docstring) and kick the watchdog."""
+        """Send the limited command (see the module docstring) and kick the watchdog. Any
+        exception on the way out, however early (a value no float holds, a wrong shape, a
+        KeyboardInterrupt), stops the device first."""
         try:
-            v = np.asarray(velocity, dtype=np.float64)
-        except (TypeError, ValueError):
-            v = np.full(self.action_low.shape, np.nan)
-        if v.shape != self.action_low.shape:
-            check_velocity(self, v)  # a ValueError: a caller's bug, nothing is sent
-        with self._lock:
             try:
+                v = np.asarray(velocity, dtype=np.float64)
+            except (TypeError, ValueError, OverflowError):  # e.g. 10**400: not a number here
+                v = np.full(self.action_low.shape, np.nan)
+            if v.shape != self.action_low.shape:
+                check_velocity(self, v)  # a ValueError: a caller's bug; the device stops
+            with self._lock:
                 if not np.all(np.isfinite(v)):
                     self.nonfinite += 1
                 safe = self._limited(v)
@@ -319,9 +324,9 @@ class SafeDevice:
                 self.commands += 1
                 if self.watchdog is not None:
                     self.watchdog.kick()
-            except BaseException:
-                self._emergency_stop()
-                raise
+        except BaseException:
+            self._emergency_stop()
+            raise
 
     def stop(self) -> None:
         """Stop now; the watchdog rests until the next command."""
