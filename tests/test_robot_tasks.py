@@ -136,6 +136,21 @@ def test_a_robot_option_that_does_not_exist_is_exit_2(tmp_path, capsys):
     assert not (tmp_path / "r").exists()
 
 
+@pytest.mark.parametrize(("env_id", "robot"), [
+    ("ur5-visual-reacher", "10.0.0.2"), ("franka-visual-reacher", "172.16.0.2"),
+    ("create-reacher", "/dev/ttyUSB0"), ("vector-charger-detector", "00a10a58")])
+def test_realtime_false_with_a_real_robot_is_exit_2_before_anything_connects(
+        tmp_path, capsys, env_id, robot):
+    """Issue 14: realtime=false turned a real robot's watchdog off without a word."""
+    run = tmp_path / "r"
+    assert main(["train", "--env", env_id, "--env-kwargs", f"robot:{robot}", "realtime:false",
+                 "--quiet", "--run-dir", str(run)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    assert "realtime=false" in err and robot in err and "watchdog" in err
+    assert not run.exists()
+
+
 def test_a_safety_stop_checkpoints_exits_4_and_the_run_resumes(tmp_path, capsys):
     from mintime.robots.create2_sim import SimulatedCreate2
 

@@ -407,7 +407,8 @@ class TaskOptions:
     - ``dt``: the control period (s); ``action_repeat`` (1 when the task has no such option)
       and ``cycle = dt / action_repeat``, the period of one command;
     - ``realtime``: the option, or when None: on for a real robot, off for "sim" (which runs
-      on simulated time);
+      on simulated time). ``realtime=False`` with a real robot is a UserError: it would run
+      the robot with no watchdog (`simulated_robot` says which addresses are simulated);
     - ``values``: every option, defaults filled in (`task_options[name]` reads one).
     """
 
@@ -425,6 +426,20 @@ class TaskOptions:
         self.cycle = self.dt / self.action_repeat
         realtime = self.values["realtime"]
         self.realtime = not self.sim if realtime is None else bool(realtime)
+        if not self.realtime and not simulated_robot(self.robot):
+            raise UserError(f"{task}: realtime=false with the real robot {self.robot!r} would "
+                            f"run it without its watchdog; realtime=false is only for a "
+                            f"simulated robot (robot=sim)")
 
     def __getitem__(self, name: str) -> Any:
         return self.values[name]
+
+
+def simulated_robot(robot: str) -> bool:
+    """Whether a task's ``robot`` option names a simulated device: "sim", a sim host's address
+    (`mintime.robots.sim_host`), or the pty of a Create 2 simulator running in this process
+    (`mintime.robots.create2_sim.running_simulator`)."""
+    from mintime.robots import create2_sim, sim_host
+
+    return (robot == "sim" or sim_host.is_address(robot)
+            or create2_sim.running_simulator(robot) is not None)
