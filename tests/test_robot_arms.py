@@ -10,6 +10,7 @@ reads, protective-stop and reflex handling, disconnect). All runs are in simulat
 from __future__ import annotations
 
 import sys
+import time
 import types
 
 import numpy as np
@@ -58,6 +59,52 @@ def test_ur5_speedj_moves_joints_with_sign_and_speed() -> None:
     name, (qd, acceleration, _) = world.calls[-1]
     assert name == "speedJ" and qd[0] == 0.4 and qd[5] == 0.0 and acceleration == 1.4
     assert state.flags["tcp"].shape == (3,) and not state.flags["protective_stop"]
+
+
+def test_ur5_driver_sets_and_kicks_the_rtde_watchdog_and_its_reset_clears_it() -> None:
+    """Issue 14: the controller's own timeout, so the arm stops when the process dies."""
+    device, world = ur5_device()
+    rng = np.random.default_rng(0)
+    device.reset(rng)
+    for _ in range(3):
+        device.command(np.full(5, 0.1))
+    names = [name for name, _ in world.calls if name in ("setWatchdog", "kickWatchdog",
+                                                           "speedJ")]
+    assert names == ["setWatchdog"] + ["kickWatchdog", "speedJ"] * 3
+    assert world.watchdog_timeout == pytest.approx(2 * ur5.DT)  # WATCHDOG_CYCLES cycles
+    # A blocking moveJ sends no kicks: the reset starts a fresh script (no watchdog) first.
+    device.reset(rng)
+    assert world.watchdog_timeout is None and world.program_running
+    assert world.called("stopScript") == 1 and world.called("reuploadScript") == 1
+    assert world.halted_at is None
+    device.command(np.full(5, 0.1))
+    assert world.called("setWatchdog") == 2 and world.watchdog_timeout == pytest.approx(0.08)
+
+
+@pytest.mark.parametrize("watchdog", [True, False])
+def test_ur5_sim_watchdog_halts_at_its_deadline_however_late_the_tick(watchdog: bool) -> None:
+    """The wall-clock model: without a watchdog the controller keeps the last speedJ (ur_rtde's
+    script keeps executing it); with one, the script halts at last kick + timeout, and a tick
+    that comes 5 s late integrates the motion only up to that deadline."""
+    world = SimulatedUR5(ur5.HOME, cycle=ur5.DT, clock="wall")
+    control = world.rtde_control()
+    world.tick(time.monotonic())
+    if watchdog:
+        assert control.setWatchdog(1 / (2 * ur5.DT))
+    control.kickWatchdog()
+    kicked = world.last_kick
+    assert control.speedJ([0.5, 0, 0, 0, 0, 0], 1.4, 0.0)
+    world.tick(kicked + 5.0)
+    if watchdog:
+        assert world.halted_at == pytest.approx(kicked + 2 * ur5.DT)
+        assert world.stopped_at == world.halted_at and not world.program_running
+        assert np.all(world.qd == 0.0)
+        assert 0.0 < world.q[0] - ur5.HOME[0] < 0.5 * 2 * ur5.DT
+        assert not control.speedJ([0.5, 0, 0, 0, 0, 0], 1.4, 0.0)
+    else:
+        assert world.halted_at is None and world.program_running
+        assert world.qd[0] == pytest.approx(0.5) and world.stopped_at is None
+        assert world.q[0] - ur5.HOME[0] > 1.0  # still going (5 s at up to 0.5 rad/s)
 
 
 def test_ur5_stop_calls_speedstop_and_close_disconnects() -> None:

@@ -24,7 +24,7 @@ from mintime.robots.franka import DT as FRANKA_DT
 from mintime.robots.franka import HOME as FRANKA_HOME
 from mintime.robots.franka_sim import SimulatedPanda
 from mintime.robots.safety import WATCHDOG_CYCLES
-from mintime.robots.sim_host import SimHost
+from mintime.robots.sim_host import SimHost, close_remote, connect
 from mintime.robots.ur5 import DT as UR5_DT
 from mintime.robots.ur5 import HOME as UR5_HOME
 from mintime.robots.ur5_sim import SimulatedUR5
@@ -108,3 +108,40 @@ def test_franka_stops_within_two_cycles_when_the_task_process_is_killed() -> Non
             errors = list(world.errors.active)
     assert errors == ["communication_constraints_violation"]
     assert stopped - killed <= WATCHDOG_CYCLES * FRANKA_DT, (stopped - killed)
+
+
+def test_the_sim_host_serves_plain_data_and_reports_a_closed_connection() -> None:
+    """Through the host: the Panda's SDK stand-in (handles, arrays, dataclass snapshots,
+    errors); closing the connection that started the controller makes the lost-packet reflex,
+    closing another one does not."""
+    world = SimulatedPanda(FRANKA_HOME, cycle=FRANKA_DT, image_size=SMALL, clock="wall")
+    with SimHost(world) as host:
+        other = connect(host.address)
+        root = connect(host.address)
+        sdk = root.sdk()
+        panda = sdk.Panda("simhost")
+        state = panda.get_state()
+        assert isinstance(state.q, list) and not state.current_errors
+        assert sdk.libfranka.RobotMode.kReflex == 4
+        assert sdk.fk(np.asarray(FRANKA_HOME)).shape == (4, 4)
+        assert root.render().shape == (*SMALL, 3)
+        controller = sdk.controllers.IntegratedVelocity()
+        panda.start_controller(controller)
+        controller.set_control(np.full(7, 0.01))
+        wait_for(lambda: bool(np.any(np.asarray(panda.get_state().dq) != 0.0)), 60.0,
+                 "the hosted arm to move")
+        try:
+            panda.start_controller(object())  # not plain data: refused on this side
+        except TypeError as error:
+            assert "plain data" in str(error)
+        else:
+            raise AssertionError("an object crossed the socket")
+        close_remote(other)
+        wait_for(lambda: host.connections == 1, 60.0, "the other connection to close")
+        with host.lock:
+            assert not world.errors and np.any(world.dq != 0.0)
+        close_remote(root)
+        wait_for(lambda: host.connections == 0, 60.0, "the connection to close")
+        with host.lock:
+            assert world.errors.active == ["communication_constraints_violation"]
+            assert np.all(world.dq == 0.0) and world.stopped_at is not None
