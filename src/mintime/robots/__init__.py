@@ -11,9 +11,11 @@ robot) from the *task* (the GoalEnv), with a camera pipeline and a safety layer 
 The per-robot modules (create2, ur5, franka, vector) provide a device on the robot's SDK or
 protocol and `make(**options) -> RobotTask`; each robot's simulated device is beside it
 (`create2_sim`, `ur5_sim`, `franka_sim`, `vector_sim`; what the last three share, the pinhole
-camera of a simulated scene, is `sim_scene`). Nothing here imports a robot SDK or OpenCV at
-import time: both are optional extras. `import mintime` imports none of this package: the
-registry imports a robot's module when its env is made. See docs/robots/README.md.
+camera of a simulated scene, is `sim_scene`; `sim_host` serves a simulated world on loopback
+so that a task in another process drives it, as the kill tests need). Nothing here imports a
+robot SDK or OpenCV at import time: both are optional extras. `import mintime` imports none of
+this package: the registry imports a robot's module when its env is made. See
+docs/robots/README.md.
 """
 
 from mintime.robots.camera import (

@@ -40,6 +40,10 @@ franka_env.py`` and ``reacher.yaml``):
 - **Safety**: a reflex (``robot_mode`` kReflex), a user stop (kUserStopped) or any
   ``current_errors`` make `unsafe` fire. `reset` calls ``recover()`` only with `auto_recover`
   (default: only the simulated robot).
+- **When the policy process dies**: libfranka's 1 kHz loop runs in that process; the robot
+  stops itself with a ``communication_constraints_violation`` reflex when the command
+  packets stop, so no driver change is needed (the simulator models it: `franka_sim`;
+  tests/test_robot_kill.py SIGKILLs the task against it).
 
 ``robot="sim"`` (the default) gives the driver `SimulatedPanda`'s panda_py stand-in
 (`mintime.robots.franka_sim`); any other value is the robot's hostname / IP (panda_py imported
