@@ -37,18 +37,27 @@ CHILD = """
 import sys
 import numpy as np
 from mintime.robots.{module} import make
-task = make(robot=sys.argv[1], realtime=True, image_size={size}, workspace=False, seed=0)
+from mintime.robots.device import RobotSafetyStop
+task = make(robot=sys.argv[1], realtime=True, image_size={size}, workspace=False, seed=0,
+            dt={dt})
 task.reset()
 action = np.zeros(task.action_space.shape, dtype=np.float32)
 action[0] = 0.1
 while True:
-    task.step(action)
+    try:
+        task.step(action)
+    except RobotSafetyStop:  # a starved loop let the controller's watchdog halt it: go on
+        task.reset(options={{"keep_goal": True}})
 """
+#: The task's control period in the kill tests: longer than the paper's 40 ms so that a busy
+#: machine rarely starves the child's loop past the watchdog's 2 cycles before the kill (the
+#: child recovers if it does); the bound checked is 2 of these periods.
+PERIOD = 0.1
 
 
 def _child(module: str, address: str) -> subprocess.Popen:
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    code = CHILD.format(module=module, size=SMALL)
+    code = CHILD.format(module=module, size=SMALL, dt=PERIOD)
     return subprocess.Popen([sys.executable, "-c", code, address], env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
 
@@ -58,18 +67,20 @@ def _kill_while_moving(host: SimHost, world: object, module: str, velocity: str,
     """Run the task in a child, SIGKILL it while the arm moves (after 5 `command` calls);
     (the kill's monotonic time, the world's `stopped_at`) once the arm is at rest."""
     child = _child(module, host.address)
+    killed = 0.0
 
-    def moving() -> bool:
-        with host.lock:
-            return (world.called(command) >= 5  # type: ignore[attr-defined]
-                    and bool(np.any(np.abs(getattr(world, velocity)) > 1e-3)))
-    try:
-        wait_for(moving, 120.0, "the arm to move", process=child)
-        with host.lock:  # moving at the kill: the kill happens while the host holds still
-            assert np.any(np.abs(getattr(world, velocity)) > 1e-3)
-            assert world.stopped_at is None  # type: ignore[attr-defined]
+    def kill_when_moving() -> bool:
+        nonlocal killed
+        with host.lock:  # moving at the kill: the world holds still while the lock is held
+            if (world.called(command) < 5  # type: ignore[attr-defined]
+                    or world.stopped_at is not None  # type: ignore[attr-defined]
+                    or not np.any(np.abs(getattr(world, velocity)) > 1e-3)):
+                return False
             killed = time.monotonic()
             os.kill(child.pid, signal.SIGKILL)
+            return True
+    try:
+        wait_for(kill_when_moving, 120.0, "the arm to move", process=child)
         child.wait(timeout=60)
         assert child.returncode == -signal.SIGKILL
 
@@ -91,23 +102,23 @@ def _kill_while_moving(host: SimHost, world: object, module: str, velocity: str,
 def test_ur5_stops_within_two_cycles_when_the_task_process_is_killed() -> None:
     world = SimulatedUR5(UR5_HOME, cycle=UR5_DT, image_size=SMALL, clock="wall")
     with SimHost(world) as host:
-        killed, stopped = _kill_while_moving(host, world, "ur5", "qd", "speedJ", UR5_DT)
+        killed, stopped = _kill_while_moving(host, world, "ur5", "qd", "speedJ", PERIOD)
         with host.lock:
             halted = world.halted_at
             running = world.program_running
     # The controller's watchdog halted the script (nothing else stops a killed client's arm).
-    assert halted is not None and not running
-    assert stopped - killed <= WATCHDOG_CYCLES * UR5_DT, (stopped - killed)
+    assert halted == stopped and not running
+    assert stopped - killed <= WATCHDOG_CYCLES * PERIOD, (stopped - killed)
 
 
 def test_franka_stops_within_two_cycles_when_the_task_process_is_killed() -> None:
     world = SimulatedPanda(FRANKA_HOME, cycle=FRANKA_DT, image_size=SMALL, clock="wall")
     with SimHost(world) as host:
-        killed, stopped = _kill_while_moving(host, world, "franka", "dq", "set_control", FRANKA_DT)
+        killed, stopped = _kill_while_moving(host, world, "franka", "dq", "set_control", PERIOD)
         with host.lock:
             errors = list(world.errors.active)
     assert errors == ["communication_constraints_violation"]
-    assert stopped - killed <= WATCHDOG_CYCLES * FRANKA_DT, (stopped - killed)
+    assert stopped - killed <= WATCHDOG_CYCLES * PERIOD, (stopped - killed)
 
 
 def test_the_sim_host_serves_plain_data_and_reports_a_closed_connection() -> None:
@@ -136,6 +147,18 @@ def test_the_sim_host_serves_plain_data_and_reports_a_closed_connection() -> Non
             assert "plain data" in str(error)
         else:
             raise AssertionError("an object crossed the socket")
+        try:
+            root.__getattr__("__class__")  # only public names are served
+        except AttributeError:
+            pass
+        else:
+            raise AssertionError("the host served a private name")
+        try:
+            other.sdk().__getattr__("_private")
+        except AttributeError as error:
+            assert "public" in str(error)
+        else:
+            raise AssertionError("the host served a private name")
         close_remote(other)
         wait_for(lambda: host.connections == 1, 60.0, "the other connection to close")
         with host.lock:

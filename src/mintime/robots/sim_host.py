@@ -23,7 +23,11 @@ Hooks the world may define (duck-typed, all optional):
 - ``world.disconnected(connection)``: a client connection (an int id) closed (the process
   died or closed it), under `lock`;
 - `current_connection()` (this module) gives, inside a served call, the id of the connection
-  making it (e.g. to remember which connection started a controller).
+  making it (e.g. to remember which connection started a controller); `request_time()` the
+  ``time.monotonic()`` at which the client sent the call (the clients are on this machine and
+  CLOCK_MONOTONIC is system-wide; never later than now), so that a world stamps a command by
+  when it was issued, not by when the host got round to it (a kick sent just before the
+  client was killed counts as before the kill).
 
 Client side (in the task's process)::
 
@@ -37,9 +41,12 @@ value, or a method / another Remote), ``remote(...)`` and ``remote.method(...)``
 ``bool(remote)`` asks the host. Arguments and results are plain data only (JSON: numbers,
 strings, lists, dicts, None; NumPy arrays as dtype + shape + base64 bytes; dataclass instances
 as read-only snapshots of their fields with the host's ``bool()``; any other object as a
-handle, a Remote). Never pickle: nothing received is executed. An exception raised on the host
-is raised in the client as the builtin exception of the same name when there is one (else a
-RuntimeError), with the host's message; a lost connection raises ConnectionError.
+handle, a Remote). Never pickle: nothing received is executed, and only public names (no
+leading underscore) are served, so a peer cannot walk from the world to a module or a
+function's globals (the host is a test fixture: it binds loopback and has no authentication).
+An exception raised on the host is raised in the client as the builtin exception of the same
+name when there is one (else a RuntimeError), with the host's message; a lost connection
+raises ConnectionError.
 
 Per-robot logic lives in the worlds (ur5_sim, franka_sim, vector_sim), not here. Frames are
 length-prefixed (4 bytes, big-endian) UTF-8 JSON objects, at most `MAX_FRAME` bytes.
@@ -78,6 +85,14 @@ def is_address(robot: Any) -> bool:
 def current_connection() -> int | None:
     """Inside a call served by a SimHost: the id of the connection making it."""
     return getattr(_local, "connection", None)
+
+
+def request_time() -> float:
+    """Inside a call served by a SimHost: when the client sent it (``time.monotonic()``, at
+    most now); elsewhere: now."""
+    now = time.monotonic()
+    sent = getattr(_local, "sent", None)
+    return now if sent is None else min(sent, now)
 
 
 def _send(sock: socket.socket, message: Any) -> None:
@@ -226,17 +241,21 @@ class SimHost:
     def _answer(self, request: Any, connection: int) -> dict[str, Any]:
         with self.lock:
             _local.connection = connection
+            sent = request.get("t") if isinstance(request, dict) else None
+            _local.sent = float(sent) if isinstance(sent, int | float) else None
             try:
                 target = self._handles[int(request["h"])]
                 op = request["op"]
+                name = request.get("a")
+                if name is not None and (not isinstance(name, str) or name.startswith("_")):
+                    raise AttributeError(f"sim host: no public attribute {name!r}")
                 if op == "get":
-                    value = getattr(target, str(request["a"]))
+                    value = getattr(target, name)
                     if callable(value) and not isinstance(value, type):
                         return {"ok": {"$": "m"}}
                     return {"ok": self._encode(value)}
                 if op == "call":
-                    name = request.get("a")
-                    fn = target if name is None else getattr(target, str(name))
+                    fn = target if name is None else getattr(target, name)
                     args = [self._decode(a) for a in request.get("args", [])]
                     kwargs = {str(k): self._decode(v) for k, v in request.get("kw", {}).items()}
                     return {"ok": self._encode(fn(*args, **kwargs))}
@@ -247,6 +266,7 @@ class SimHost:
                 return {"err": [type(error).__name__, str(error)]}
             finally:
                 _local.connection = None
+                _local.sent = None
 
     # -- plain data --------------------------------------------------------------------------
     def _handle(self, obj: Any) -> dict[str, Any]:
@@ -335,6 +355,7 @@ class _Client:
 
     def request(self, message: dict[str, Any]) -> Any:
         with self.lock:
+            message["t"] = time.monotonic()
             try:
                 _send(self.sock, message)
                 reply = _recv(self.sock)

@@ -23,13 +23,14 @@ the driver runs its real code path against this model.
 **The RTDE watchdog** (ur_rtde's ``setWatchdog(min_frequency)`` / ``kickWatchdog()``: "the
 default action taken is to shutdown the control, if the watchdog is not kicked with the minimum
 frequency"): once set, the control script halts when no kick came within ``1 /
-min_frequency`` seconds of the last one: the joints stop at that deadline (`halted_at`, the
-deadline on the world's clock: ``time.monotonic()`` in wall mode, however late the tick that
-finds it runs) and ``isProgramRunning()`` is false; a re-uploaded script has no watchdog until
-it is set again. Without a watchdog the control script keeps executing the last ``speedJ``
-(the registers keep their last values; ``speedJ``'s `time` argument is only how long the
-controller runs the command before the call returns): a lost connection (`disconnected`, or the
-client process killed) changes nothing and the arm keeps moving, as the real controller would.
+min_frequency`` seconds of the last one (hosted, a kick counts from when the client sent it):
+the joints stop at that deadline (`halted_at`, the deadline on the world's clock:
+``time.monotonic()`` in wall mode, however late the tick that finds it runs) and
+``isProgramRunning()`` is false; a re-uploaded script has no watchdog until it is set again.
+Without a watchdog the control script keeps executing the last ``speedJ`` (the registers keep
+their last values; ``speedJ``'s `time` argument is only how long the controller runs the
+command before the call returns): a lost connection (`disconnected`, or the client process
+killed) changes nothing and the arm keeps moving, as the real controller would.
 `stopped_at` is the world-clock time at which the joints last came to rest (None while moving).
 
 One concept, one module (a little over 500 lines): the UR5's model and the three ur_rtde
@@ -50,6 +51,7 @@ from typing import Any
 
 import numpy as np
 
+from mintime.robots.sim_host import request_time
 from mintime.robots.sim_scene import CallRecorder, PinholeCamera, paint, rot_z
 
 #: The UR5's standard DH parameters (Universal Robots; the `ik_params` of SenseAct's UR5 setups):
@@ -176,6 +178,11 @@ class SimulatedUR5(CallRecorder):
         if self.clock == "wall":
             return self._segment_end if self._segment_end is not None else time.monotonic()
         return self.time
+
+    def command_time(self) -> float:
+        """When the command being served was issued: `now`, or hosted (wall clock) the
+        client's send time (`mintime.robots.sim_host.request_time`)."""
+        return request_time() if self.clock == "wall" else self.time
 
     def tick(self, now: float) -> None:
         """Wall clock: integrate up to `now` (``time.monotonic()``), halting the control script
@@ -382,13 +389,13 @@ class SimulatedRTDEControl:
         if not (w.connected and w.program_running) or not min_frequency > 0:
             return False
         w.watchdog_timeout = 1.0 / float(min_frequency)
-        w.last_kick = w.now()
+        w.last_kick = w.command_time()
         return True
 
     def kickWatchdog(self) -> bool:
         w = self.world
         w.record("kickWatchdog")
-        w.last_kick = w.now()
+        w.last_kick = w.command_time()
         return w.connected and w.program_running
 
     def speedStop(self, a: float = 10.0) -> bool:
