@@ -30,6 +30,16 @@ Drive Direct 0 0; `close` stops, pauses the stream, sends Stop (173) and closes 
 - ``realtime=False`` (the simulator in tests and `mintime hits`): each command waits for the
   next stream frame that reports it (the simulator with ``clock="step"`` sends one per
   command), so a step's state is the one after its command.
+- Killed policy (real time): the OI has no command timeout (the robot drives at the last Drive
+  Direct's speeds until told otherwise, by the spec), so `connect` starts a
+  `mintime.robots.watchdog_process.WatchdogProcess` that opens the serial port itself
+  (`PortStopper`: write only, so the driver's sensor stream stays the driver's), gets a
+  heartbeat byte with every Drive Direct, and on EOF (the policy process died) or
+  ``WATCHDOG_CYCLES`` cycles of silence while moving (it hangs) writes
+  `open_interface.stop_after_any` (Drive Direct 0 0 after zero padding, so a command the
+  killed process left half written cannot swallow it). `close` stops, ends the watchdog
+  cleanly (no stop after the close), then pauses the stream and sends Stop. A watchdog that
+  has ended early is unsafe (`unsafe`). Non-real-time runs start none.
 
 Action: [-1, 1]^2 -> (left, right) wheel velocities in +-`max_speed` mm/s. The default,
 150 mm/s, is 30% of the OI's 500 mm/s range: slow enough that a policy driving into a wall or
@@ -43,10 +53,11 @@ speaking the OI; closed with the task), anything else is the serial port of a re
 (``/dev/ttyUSB0``) or of a simulator started by the caller. ``camera="sim"`` renders the
 simulator's front camera; otherwise an OpenCV source (`mintime.robots.camera.make_camera`).
 
-Tested (tests/test_create2.py) against the simulator on a real pty with real pyserial and real
-threads; no Create 2 was attached. See docs/robots/create2.md.
+Tested (tests/test_create2.py, tests/test_robot_kill_mobile.py: SIGKILL of the task's process)
+against the simulator on a real pty with real pyserial, real threads and real processes; no
+Create 2 was attached. See docs/robots/create2.md.
 
-One concept, one module (a little over 500 lines): the driver of one robot as the paper's task
+One concept, one module (about 650 lines): the driver of one robot as the paper's task
 uses it, its state, safety and reset being the device half of one RobotTask (the bytes it
 speaks live in `open_interface`, its simulated room in `create2_sim`).
 """
@@ -56,6 +67,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import math
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -71,6 +83,7 @@ from mintime.robots.create2_sim import ROOM_SIDE
 from mintime.robots.device import RobotSafetyStop, RobotState
 from mintime.robots.safety import WATCHDOG_CYCLES, SafeDevice, SafetyLimits
 from mintime.robots.task import MaskGoalTest, RobotTask, TaskOptions
+from mintime.robots.watchdog_process import WatchdogProcess
 from mintime.runtime import one_line
 from mintime.values import number
 
@@ -134,6 +147,8 @@ class Create2:
     reports it (``realtime=False``). `frame_timeout`: how long to wait for a frame (s);
     `connect_timeout`: for the first one. `dock_timeout`, `charge_timeout`: how long a reset
     waits for the dock and for the charge (s) before it gives up with a RobotSafetyStop.
+    `watchdog`: seconds of silence after which a separate watchdog process stops the robot
+    (it also stops it at once when this process dies); None: no watchdog process.
     Counters: `frames`, `missed_frames` (sync waits that timed out), `parser` statistics.
     """
 
@@ -145,6 +160,7 @@ class Create2:
                  frame_timeout: float = 1.0, connect_timeout: float = 2.0,
                  dock_timeout: float = 600.0,
                  charge_timeout: float = 6 * 3600.0, log_every: float = 60.0,
+                 watchdog: float | None = None,
                  on_close: Callable[[], None] | None = None) -> None:
         self.port = str(port)
         speed = number("max_speed", max_speed)
@@ -175,6 +191,9 @@ class Create2:
         self.missed_frames = 0
         self.docks = 0
         self._on_close = on_close
+        self.watchdog = (WatchdogProcess("mintime.robots.create2:PortStopper",
+                                         {"port": self.port}, watchdog, name="Create 2")
+                         if watchdog is not None else None)
         self._serial: Any = None
         self._reader: threading.Thread | None = None
         self._running = False
@@ -211,6 +230,13 @@ class Create2:
             raise UserError(f"no sensor stream from a Create 2 on {self.port} within "
                             f"{self.connect_timeout:g} s (is it switched on, the cable in, the "
                             f"port right?)")
+        if self.watchdog is not None:
+            try:
+                self.watchdog.start()
+            except BaseException:
+                self._write(oi.stop())
+                self._shutdown()
+                raise
         self._base = (self._left_mm, self._right_mm)
         logger.info("Create 2 on %s: streaming %d packets, battery %.0f%%", self.port,
                     len(STREAM_PACKETS), 100 * self._battery(self._latest))
@@ -249,11 +275,16 @@ class Create2:
             self.frames += 1
             self._cond.notify_all()
 
-    def _write(self, data: bytes) -> None:
+    def _write(self, data: bytes, beat: bool | None = None) -> None:
+        """Write `data`; with `beat`, then give the watchdog process its heartbeat (True: a
+        moving command, False: a stop), under the same lock so that the beats' order is the
+        commands' order."""
         if self._serial is None:
             raise RuntimeError(f"Create 2 on {self.port}: not connected")
         with self._write_lock:
             self._serial.write(data)
+            if beat is not None and self.watchdog is not None:
+                self.watchdog.beat(beat)
 
     def _wait_frame(self, count: int, timeout: float,
                     requested: tuple[int, int] | None = None) -> bool:
@@ -318,7 +349,7 @@ class Create2:
         """Drive Direct; in sync mode, wait for the frame that reports it."""
         with self._cond:
             count = self.frames
-        self._write(oi.drive_direct(left, right))
+        self._write(oi.drive_direct(left, right), beat=(left, right) != (0, 0))
         if self.sync and not self._wait_frame(count, self.frame_timeout, (left, right)):
             self.missed_frames += 1
             logger.warning("Create 2 on %s: no sensor frame reported the command (%d, %d) "
@@ -345,6 +376,9 @@ class Create2:
             return f"the Create 2 left {self.mode} mode (OI mode {mode})"
         if self._error is not None:
             return f"the serial port failed: {one_line(self._error)}"
+        problem = self.watchdog.problem() if self.watchdog is not None else None
+        if problem:
+            return f"{problem}: the robot would not stop if this process died"
         if not self.sync and time.monotonic() - state.time > STREAM_SILENCE:
             return f"no sensor frame for {time.monotonic() - state.time:.1f} s"
         return None
@@ -382,13 +416,20 @@ class Create2:
             return
         try:
             if self._serial is not None:
+                stopped = False
                 try:
-                    self._write(oi.drive_direct(0, 0))
+                    self._write(oi.drive_direct(0, 0), beat=False)
+                    stopped = True
+                    if self.watchdog is not None:    # after our stop: it exits without one
+                        self.watchdog.close()
                     self._write(oi.pause_resume_stream(False))
                     self._write(oi.stop())
                     self._serial.flush()
                 except Exception as error:
                     logger.error("Create 2 on %s: closing: %s", self.port, one_line(error))
+                finally:
+                    if self.watchdog is not None and not stopped:
+                        self.watchdog.abandon()      # our stop failed: the watchdog's
             self._closed = True
             self._shutdown()
         finally:
@@ -398,6 +439,8 @@ class Create2:
                 on_close()
 
     def _shutdown(self) -> None:
+        if self.watchdog is not None:
+            self.watchdog.close()
         self._running = False
         if self._reader is not None:
             self._reader.join(timeout=1.0)
@@ -526,6 +569,32 @@ class Create2:
         return None
 
 
+class PortStopper:
+    """The watchdog process's own connection to a Create 2 (`WatchdogProcess`'s stopper):
+    the serial port opened for writing only. It never reads, so the sensor stream stays the
+    driver's, and it leaves the line's settings (115200 8N1 raw) as the driver set them: they
+    hold while any process keeps the port open, and the watchdog keeps it open. `stop` writes
+    `open_interface.stop_after_any` in one blocking ``write()``."""
+
+    def __init__(self, port: str) -> None:
+        self.port = str(port)
+        try:
+            self.fd: int | None = os.open(self.port, os.O_WRONLY | os.O_NOCTTY)
+        except OSError as error:
+            raise UserError(f"cannot open the Create 2's serial port {self.port}: "
+                            f"{one_line(error)}") from None
+
+    def stop(self) -> None:
+        if self.fd is None:
+            raise RuntimeError(f"the watchdog's port {self.port} is closed")
+        os.write(self.fd, oi.stop_after_any())
+
+    def close(self) -> None:
+        fd, self.fd = self.fd, None
+        if fd is not None:
+            os.close(fd)
+
+
 def _fraction(name: str, value: Any) -> float:
     v = number(name, value)
     if not 0 < v < 1:
@@ -562,6 +631,7 @@ def make(**options: Any) -> RobotTask:
     device = Create2(port, max_speed=o["max_speed"], mode=str(o["mode"]), dt=dt,
                      sync=not realtime, battery_low=o["battery_low"],
                      battery_full=o["battery_full"],
+                     watchdog=WATCHDOG_CYCLES * dt if realtime else None,
                      on_close=sim.close if started_sim and sim is not None else None)
     try:
         limits = SafetyLimits(device.max_speed, number("max_acceleration", o["max_acceleration"]),

@@ -26,15 +26,21 @@ The robot (`Create2World`, usable on its own):
   reverts to Passive, as the spec says; in Passive mode drive commands are ignored.
 
 Clocks. ``clock="wall"``: the thread integrates the robot in real time and streams a frame
-every 15 ms, as the robot does. ``clock="step"``: the robot's time advances only by `step`
+every 15 ms, as the robot does. The OI has no command timeout: the robot drives at the last
+Drive Direct's wheel speeds until another command changes them, also when whoever wrote it
+has gone (the port closed, the process killed); the simulator does the same (tested:
+tests/test_robot_kill_mobile.py), which is why the driver runs a watchdog process in real
+time (`mintime.robots.watchdog_process`). ``clock="step"``: the robot's time advances only by `step`
 seconds per Drive Direct command (the task's control cycle; the wheels run at the new
 velocities for that time) and one stream frame goes out after each, so a run is deterministic
 and as fast as the host can go. In both clocks the robot's own behaviour (docking, charging)
 runs on the wall clock sped up by `speedup`, since no host command paces it.
 
-Faults for tests: `inject_wheel_drop`, `inject_cliff`, `set_battery`, `inject_garbage` (bytes
-on the line before the next frame), `drop_frames` (frames not sent), `corrupt_frames` (a data
-byte flipped), `clear_faults`.
+`drives` logs each Drive Direct executed: (the `time.monotonic()` at which the simulator
+applied it, the left and right wheel speeds it left the robot at), so a test measures when a
+stop took effect on the robot's side. Faults for tests: `inject_wheel_drop`,
+`inject_cliff`, `set_battery`, `inject_garbage` (bytes on the line before the next frame),
+`drop_frames` (frames not sent), `corrupt_frames` (a data byte flipped), `clear_faults`.
 
 One simulated robot in one module (over the project's ~500 lines on purpose): the world's
 physics and the OI face that drives it share one state (modes, latched faults, the stream's
@@ -43,6 +49,7 @@ clock) as the spec defines it. If it must be cut, the seam is before `SimulatedC
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import logging
 import math
@@ -425,6 +432,9 @@ class SimulatedCreate2:
         self.stream_paused = False
         self.frames_sent = 0
         self.commands: list[int] = []    # opcodes received, in order (for tests)
+        #: (monotonic time applied, left, right) of each Drive Direct executed (the newest).
+        self.drives: collections.deque[tuple[float, float, float]] = collections.deque(
+            maxlen=10000)
         self._lock = threading.RLock()
         self._pending = bytearray()
         self._garbage = bytearray()
@@ -479,6 +489,16 @@ class SimulatedCreate2:
             self.world.internal_charger = False
             self._garbage.clear()
             self._drop = self._corrupt = 0
+
+    def drive_log(self) -> list[tuple[float, float, float]]:
+        """A copy of `drives` (thread-safe)."""
+        with self._lock:
+            return list(self.drives)
+
+    def pending_bytes(self) -> int:
+        """Bytes of a command received but not yet complete (the OI waits for the rest)."""
+        with self._lock:
+            return len(self._pending)
 
     def pose(self) -> tuple[float, float, float]:
         with self._lock:
@@ -665,6 +685,7 @@ class SimulatedCreate2:
             if self._drives():
                 w.set_wheels(left, right)
                 self._apply_safety()
+                self.drives.append((time.monotonic(), w.left, w.right))
             if self.clock == "step" and self._drives():
                 w.advance(self.step)
                 self._apply_safety()

@@ -317,6 +317,33 @@ def drive_direct(left: float, right: float) -> bytes:
     return bytes([Opcode.DRIVE_DIRECT]) + _int16(right_v) + _int16(left_v)
 
 
+#: Zero bytes the watchdog's stop starts with (`stop_after_any`): more than any command the
+#: driver sends can still owe after it was cut off (its Stream of 18 packets: 18 ids).
+STOP_PADDING = 32
+
+
+def stop_after_any() -> bytes:
+    """Drive Direct 0 0 that stops the robot even after a command left half written.
+
+    The OI reads a command as an opcode and then its data bytes, with no timeout between
+    them. A writer killed in the middle of a command (pyserial writes a 5-byte Drive Direct in
+    pieces when the line's output buffer is nearly full) leaves the OI waiting for the rest,
+    and a plain Drive Direct 0 0 written next would be read as that rest: [145, hi, lo] +
+    [145, 0, 0, 0, 0] is Drive Direct (hi lo, 0x9100) followed by three ignored zeros, and the
+    robot does not stop. So the stop is `STOP_PADDING` zero bytes and then Drive Direct 0 0:
+    the zeros complete whatever command was cut off (every command whose remaining data is at
+    most 32 bytes: each fixed-length one, Schedule's 15 being the longest; Song, whose count
+    or notes the zeros fill; Stream and Query List cut off after their count byte owe that
+    many ids, the driver's Stream 18), zeros left over at a command boundary are no opcode and
+    the OI skips them, and the Drive Direct 0 0 is read from its own opcode: it is the last
+    command the robot executes. A command cut off in the middle completes with zeros and runs
+    for the 3 ms the remaining bytes take on the line at 115200 baud. The 37 bytes go out in
+    one ``write()``, which the kernel's tty layer does not interleave with another process's
+    writes to the same port (it holds the tty's write lock for the whole call), so the driver,
+    if it is alive, cannot split them either."""
+    return bytes(STOP_PADDING) + drive_direct(0, 0)
+
+
 def drive(velocity: float, radius: int) -> bytes:
     """Drive (137): a velocity (mm/s, -500..500) along a radius (mm, -2000..2000, or 32767 /
     32768 straight, -1 clockwise / 1 counter-clockwise in place)."""
