@@ -29,11 +29,13 @@ pytest.importorskip("serial")
 cv2 = pytest.importorskip("cv2")
 
 from mintime.errors import UserError  # noqa: E402
-from mintime.robots import create2  # noqa: E402
+from mintime.robots import create2, vector  # noqa: E402
 from mintime.robots import open_interface as oi  # noqa: E402
 from mintime.robots.create2 import Create2, PortStopper  # noqa: E402
 from mintime.robots.create2_sim import SimulatedCreate2  # noqa: E402
 from mintime.robots.safety import WATCHDOG_CYCLES  # noqa: E402
+from mintime.robots.sim_host import SimHost, close_remote  # noqa: E402
+from mintime.robots.vector_sim import SimulatedVector  # noqa: E402
 from mintime.robots.watchdog_process import WatchdogProcess  # noqa: E402
 from tests.helpers import wait_for  # noqa: E402
 
@@ -147,8 +149,10 @@ def test_the_watchdogs_stop_is_not_swallowed_by_a_half_written_command(sim):
         os.close(writer)
 
 
-def test_a_hung_policy_is_stopped_after_two_cycles_and_a_command_rearms(sim, capfd):
-    timeout = WATCHDOG_CYCLES * create2.DT
+def test_a_hung_policy_is_stopped_after_its_timeout_and_a_command_rearms(sim, capfd):
+    # A timeout longer than the driver's 2 cycles (the kill test checks those), so that a
+    # busy machine cannot stall this test's own command-then-stop past it.
+    timeout = 0.3
     device = Create2(sim.port, watchdog=timeout)
     device.connect()
     try:
@@ -161,9 +165,9 @@ def test_a_hung_policy_is_stopped_after_two_cycles_and_a_command_rearms(sim, cap
             assert sim.drive_log()[-1][0] - sent >= timeout   # not before the silence ended
         device.command(np.array([80.0, 80.0]))
         device.stop()                 # a stop rests it: nothing moves, nothing to watch
-        time.sleep(5 * timeout)       # (the absence of a stop takes a wait to show)
-        stops = capfd.readouterr().err.count("no command for")
-        assert stops == 2, stops
+        time.sleep(3 * timeout)       # (the absence of a stop takes a wait to show)
+        err = capfd.readouterr().err
+        assert err.count("no command for") == 2, err
         assert device.unsafe(device.read()) is None
     finally:
         device.close()
@@ -220,3 +224,86 @@ def test_sigkill_of_the_create2_task_stops_the_robot_within_two_cycles(sim, tmp_
             child.wait()
         if watchdog and not gone(watchdog):
             os.kill(watchdog, signal.SIGKILL)
+
+
+# -- the Vector ----------------------------------------------------------------------------------
+VECTOR_CHILD = """
+import sys
+import numpy as np
+from mintime.robots import vector
+env = vector.make(robot=sys.argv[1], realtime=True, camera="file:" + sys.argv[2],
+                  image_size=(30, 40), frame_stack=1, backoff=0, seed=0)
+env.reset()
+watchdog = getattr(env.device.device, "watchdog", None)
+print("stepping", watchdog.pid if watchdog is not None else 0, flush=True)
+while True:
+    env.step(np.array([0.5, 0.5]))
+"""
+
+
+@pytest.fixture
+def vector_host():
+    world = SimulatedVector(cycle=vector.DT, image_size=(30, 40), clock="wall")
+    with SimHost(world) as host:
+        yield world, host
+
+
+def wheels(world: SimulatedVector, host: SimHost) -> tuple[float, float]:
+    with host.lock:
+        return world.left, world.right
+
+
+def test_a_simulated_vector_whose_connection_is_lost_drives_on(vector_host):
+    """No motor timeout (the SDK documents none): a connection that drops without a
+    disconnect leaves the wheels turning, on the wall clock."""
+    world, host = vector_host
+    sdk = vector.sim_host_sdk(host.address)("sim")
+    sdk.robot.motors.set_wheel_motors(40.0, 40.0)
+    close_remote(sdk.root)
+    wait_for(lambda: world.lost == 1, timeout=10)
+    with host.lock:
+        x = world.x
+    wait_for(lambda: world.x > x + 0.01, timeout=10, what="the Vector to drive on")
+    assert wheels(world, host) == (40.0, 40.0)
+
+
+def test_sigkill_of_the_vector_task_stops_the_robot_within_two_cycles(vector_host, tmp_path):
+    world, host = vector_host
+    child, watchdog = start_child(VECTOR_CHILD, host.address, str(image_dir(tmp_path)),
+                                  tmp_path=tmp_path)
+    try:
+        wait_for(lambda: min(wheels(world, host)) > 0, timeout=60,
+                 what="the policy to drive the robot", process=child)
+        killed_at = kill(child)
+        wait_for(lambda: wheels(world, host) == (0.0, 0.0), timeout=30,
+                 what="the robot to stop after the kill (it drives on)")
+        with host.lock:
+            log = list(world.wheel_log)
+        stop = next(t for t, left, right in log if t >= killed_at and (left, right) == (0, 0))
+        assert stop - killed_at <= WATCHDOG_CYCLES * vector.DT, stop - killed_at
+        assert world.called("stop_all_motors") == 1     # the watchdog's, on its own connection
+        wait_for(lambda: gone(watchdog), timeout=30, what="the watchdog process to exit")
+        wait_for(lambda: host.connections == 0, timeout=30)
+        assert wheels(world, host) == (0.0, 0.0)
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait()
+        if watchdog and not gone(watchdog):
+            os.kill(watchdog, signal.SIGKILL)
+
+
+def test_a_clean_close_of_the_vector_task_ends_its_watchdog_without_a_stop(vector_host,
+                                                                          tmp_path, capfd):
+    world, host = vector_host
+    env = vector.make(robot=host.address, realtime=True, camera=f"file:{image_dir(tmp_path)}",
+                      image_size=(30, 40), frame_stack=1, backoff=0, seed=0)
+    watchdog = env.device.device.watchdog
+    assert watchdog is not None and watchdog.process is not None
+    env.reset()
+    env.step(np.array([0.5, 0.5]))
+    env.close()
+    assert watchdog.process.returncode == 0
+    assert world.called("stop_all_motors") == 0 and "stopped" not in capfd.readouterr().err
+    wait_for(lambda: host.connections == 0, timeout=30)
+    assert wheels(world, host) == (0.0, 0.0)

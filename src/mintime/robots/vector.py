@@ -29,14 +29,29 @@ The task (`make(**options) -> RobotTask`):
   wheels and raises `RobotSafetyStop`).
 
 ``robot="sim"`` (the default) gives the driver `SimulatedVector`'s anki_vector stand-in
-(`mintime.robots.vector_sim`): the same `VectorDevice` and `VectorCamera` code runs. Any other
-value is the robot's serial number ("" for the SDK's default robot); anki_vector is imported
-then (``pip install mintime[vector]``).
+(`mintime.robots.vector_sim`): the same `VectorDevice` and `VectorCamera` code runs. A sim
+host's address (``robot=simhost://127.0.0.1:PORT``, `mintime.robots.sim_host`) reaches a
+simulated Vector served by another process (on the wall clock) through the same stand-in. Any
+other value is the robot's serial number ("" for the SDK's default robot); anki_vector is
+imported then (``pip install mintime[vector]``).
+
+**Killed policy** (real time, a robot that outlives this process: a real one or a sim host's):
+the SDK documents no motor timeout when the connection is lost, so the Vector is taken to
+keep its last wheel speeds (the simulator does). `connect` therefore starts a
+`mintime.robots.watchdog_process.WatchdogProcess` holding its own SDK connection
+(`SdkStopper`: connected without behaviour control, so it takes none from the driver); every
+command gives it a heartbeat byte, and on EOF (this process died) or ``WATCHDOG_CYCLES``
+cycles of silence while moving it requests control at the SDK's highest priority and calls
+``motors.stop_all_motors()``. `close` stops, then ends the watchdog cleanly (no stop after the
+close). A watchdog that ended early is `unsafe`. The control request and stop on a real robot
+go over WiFi (gRPC) and were not run on one: their latency is the SDK's.
 
 Tested (tests/test_vector.py, on the simulated SDK in simulated time; no SDK installed, no
 robot attached): command signs and speeds, stop and close, the safety stops, the
 formulations, random-policy hits, the UserErrors for a missing SDK and an unreachable robot;
-docs/robots/vector.md.
+and (tests/test_robot_kill_mobile.py, a simulated Vector on the wall clock behind a sim host)
+SIGKILL of the task's process stops the wheels within two cycles, a clean close ends the
+watchdog without a stop. docs/robots/vector.md.
 """
 
 from __future__ import annotations
@@ -55,11 +70,13 @@ from mintime.envs.image_goals import (
     ColourRange,
 )
 from mintime.errors import UserError
+from mintime.robots import sim_host
 from mintime.robots.camera import CameraTimeout, Frame, make_camera
 from mintime.robots.device import RobotState, check_velocity
 from mintime.robots.safety import WATCHDOG_CYCLES, SafeDevice, SafetyLimits
 from mintime.robots.task import MaskGoalTest, RobotTask, TaskOptions
-from mintime.robots.vector_sim import VECTOR_TRACK, SimulatedVector
+from mintime.robots.vector_sim import VECTOR_TRACK, SimulatedVector, vector_util
+from mintime.robots.watchdog_process import WatchdogProcess
 from mintime.runtime import one_line
 from mintime.values import number
 
@@ -119,6 +136,21 @@ def _connect_sdk(serial: str) -> types.SimpleNamespace:
     return types.SimpleNamespace(robot=robot, util=anki_vector.util)
 
 
+def sim_host_sdk(address: str) -> SdkFactory:
+    """A `_connect_sdk` stand-in over a simulated Vector served at a sim host's `address`: one
+    connection per call (the util values are built here: plain data to the host)."""
+    def connect(serial: str, behavior_control_level: Any = "default") -> types.SimpleNamespace:
+        try:
+            root = sim_host.connect(address)
+        except (OSError, ValueError) as error:
+            raise UserError(f"cannot reach the simulated Vector at {address}: "
+                            f"{one_line(error)}") from None
+        robot = root.sdk().Robot(serial, behavior_control_level=behavior_control_level)
+        robot.connect()
+        return types.SimpleNamespace(robot=robot, util=vector_util, root=root)
+    return connect
+
+
 def simulated_sdk(world: SimulatedVector) -> SdkFactory:
     """A `_connect_sdk` stand-in over a simulated Vector."""
     def connect(serial: str) -> types.SimpleNamespace:
@@ -135,7 +167,10 @@ class VectorDevice:
     name = "vector"
 
     def __init__(self, serial: str = "sim", *, connect_sdk: SdkFactory | None = None,
-                 speed_max: float = SPEED_MAX, backoff: float = BACKOFF) -> None:
+                 speed_max: float = SPEED_MAX, backoff: float = BACKOFF,
+                 watchdog: float | None = None) -> None:
+        """`watchdog`: seconds of silence after which a separate watchdog process with its
+        own SDK connection stops the robot (at once when this process dies); None: none."""
         self.serial = str(serial)
         self._connect_sdk = connect_sdk or _connect_sdk
         self.speed_max = number("speed_max", speed_max)
@@ -146,13 +181,26 @@ class VectorDevice:
         self.util: Any = None
         self._origin = (0.0, 0.0, 0.0)
         self._closed = False
+        self._root: Any = None
+        self.watchdog = (WatchdogProcess("mintime.robots.vector:SdkStopper",
+                                         {"serial": self.serial}, watchdog, name="Vector")
+                         if watchdog is not None else None)
 
     def connect(self) -> None:
         if self.robot is not None:
             return
         sdk = self._connect_sdk(self.serial)
         self.robot, self.util = sdk.robot, sdk.util
+        self._root = getattr(sdk, "root", None)   # a sim host's connection
         self._closed = False
+        if self.watchdog is not None:
+            try:
+                self.watchdog.start()
+            except BaseException:
+                with contextlib.suppress(Exception):
+                    self.robot.disconnect()
+                self.robot = None
+                raise
         # Head level (the camera looks straight ahead), lift down, off the charger.
         self.robot.behavior.set_head_angle(self.util.degrees(0.0))
         self.robot.behavior.set_lift_height(0.0)
@@ -185,12 +233,16 @@ class VectorDevice:
     def command(self, velocity: np.ndarray) -> None:
         v = check_velocity(self, velocity)
         self.robot.motors.set_wheel_motors(float(v[0]), float(v[1]))
+        if self.watchdog is not None:
+            self.watchdog.beat(bool(np.any(v != 0)))
 
     def stop(self) -> None:
         if self.robot is None:
             return
         with contextlib.suppress(Exception):  # the SDK's errors are its own; stop is best effort
             self.robot.motors.set_wheel_motors(0.0, 0.0)
+            if self.watchdog is not None:
+                self.watchdog.beat(False)
 
     def reset(self, rng: np.random.Generator) -> None:
         """Back off `backoff` mm, turn to a random heading (blocking); ends stopped."""
@@ -212,6 +264,9 @@ class VectorDevice:
             return "cliff detected"
         if state.flags.get("picked_up"):
             return "picked up"
+        problem = self.watchdog.problem() if self.watchdog is not None else None
+        if problem:
+            return f"{problem}: the robot would not stop if this process died"
         return None
 
     def close(self) -> None:
@@ -219,11 +274,59 @@ class VectorDevice:
             self._closed = True
             return
         self._closed = True
-        self.stop()
+        try:
+            self.robot.motors.set_wheel_motors(0.0, 0.0)
+        except Exception:
+            if self.watchdog is not None:   # our stop failed: the watchdog's
+                self.watchdog.abandon()
+        if self.watchdog is not None:       # after the stop: it exits without one
+            self.watchdog.close()
         with contextlib.suppress(Exception):
             self.robot.camera.close_camera_feed()
         with contextlib.suppress(Exception):
             self.robot.disconnect()
+        if self._root is not None:
+            sim_host.close_remote(self._root)
+
+
+class SdkStopper:
+    """The watchdog process's own connection to a Vector (`WatchdogProcess`'s stopper): an SDK
+    connection without behaviour control (so it takes none from the driver while the driver
+    lives); `stop` requests control at the SDK's highest priority (the driver's connection
+    has lost it when its process died, or yields it when it hangs), then stops all motors.
+    `serial` as the task's ``robot``: a sim host's address reaches a simulated Vector."""
+
+    def __init__(self, serial: str) -> None:
+        self.root: Any = None
+        if sim_host.is_address(serial):
+            sdk = sim_host_sdk(serial)(serial, behavior_control_level=None)
+            self.robot, self.root = sdk.robot, sdk.root
+            self.priority: Any = "override_behaviors"
+            return
+        try:
+            import anki_vector
+            from anki_vector.connection import ControlPriorityLevel
+        except ImportError:
+            raise UserError("the Vector driver needs wirepod-vector-sdk: pip install "
+                            "mintime[vector]") from None
+        self.priority = ControlPriorityLevel.OVERRIDE_BEHAVIORS_PRIORITY
+        try:
+            self.robot = anki_vector.Robot(serial=serial or None, default_logging=False,
+                                           behavior_control_level=None)
+            self.robot.connect()
+        except Exception as error:
+            raise UserError(f"the watchdog cannot reach the Vector {serial or '(default)'}: "
+                            f"{one_line(error)}") from None
+
+    def stop(self) -> None:
+        self.robot.conn.request_control(behavior_control_level=self.priority, timeout=1.0)
+        self.robot.motors.stop_all_motors()
+
+    def close(self) -> None:
+        with contextlib.suppress(Exception):
+            self.robot.disconnect()
+        if self.root is not None:
+            sim_host.close_remote(self.root)
 
 
 class VectorCamera:
@@ -303,9 +406,16 @@ def make(**options: Any) -> RobotTask:
 
     size = image_size_option(o["image_size"])
     world = SimulatedVector(cycle=cycle, image_size=size) if sim else None
-    device = VectorDevice(o.robot,
-                          connect_sdk=simulated_sdk(world) if world is not None else None,
-                          speed_max=o["speed_max"], backoff=o["backoff"])
+    if world is not None:
+        connect_sdk: SdkFactory | None = simulated_sdk(world)
+    elif sim_host.is_address(o.robot):
+        connect_sdk = sim_host_sdk(o.robot)
+    else:
+        connect_sdk = None
+    # A watchdog process in real time, for a robot that outlives this process (not "sim").
+    device = VectorDevice(o.robot, connect_sdk=connect_sdk, speed_max=o["speed_max"],
+                          backoff=o["backoff"],
+                          watchdog=WATCHDOG_CYCLES * cycle if realtime and not sim else None)
     limits = SafetyLimits(device.speed_max, number("acceleration", o["acceleration"]), cycle)
     safe = SafeDevice(device, limits, dt=cycle,
                       watchdog_cycles=WATCHDOG_CYCLES if realtime else 0)

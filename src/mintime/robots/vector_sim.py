@@ -9,19 +9,33 @@ degrees wide, 3 cm above the floor) looks straight ahead. The arena's size and t
 were chosen so that a random policy hits the goal about as often as Table 2 says the real one
 did (docs/robots/vector.md). ``drive_straight`` and ``turn_in_place`` block for their duration.
 
-Every velocity command advances the simulated clock by one command cycle (`cycle` seconds, the
-task's ``dt / action_repeat``), and blocking motions advance it by their duration: runs are
-deterministic and faster than real time. Nothing here imports an SDK; with ``robot="sim"`` the
-driver runs its real code path against this model.
+Clocks. ``clock="step"`` (the default): every velocity command advances the simulated clock
+by one command cycle (`cycle` seconds, the task's ``dt / action_repeat``), and blocking motions
+advance it by their duration: runs are deterministic and faster than real time. ``clock="wall"``
+(served by `mintime.robots.sim_host.SimHost` to a task in another process): the wheels run on
+the wall clock (`tick(now)` integrates them up to `now`); blocking motions complete at once.
+Nothing here imports an SDK; with ``robot="sim"`` (or a sim host's address) the driver runs its
+real code path against this model.
+
+Lost connections. The SDK documents no motor timeout: a Vector whose SDK connection is lost
+(the process driving it killed) is modelled as keeping its last wheel speeds (`disconnected`,
+the sim host's hook, changes nothing); a clean ``disconnect()`` of the robot that holds
+behaviour control stops the wheels (the robot's own behaviours take over). Each `Robot` is one
+SDK connection with its own state: ``behavior_control_level=None`` connects without behaviour
+control, and the motor calls then raise until ``conn.request_control()`` (the SDK's
+``requires_control``), which is how the driver's watchdog process holds its own connection.
+`wheel_log` records each change of the wheel speeds: (`time.monotonic()`, left, right).
 
 Test hooks: ``SimulatedVector.inject(cliff=..., picked_up=..., on_charger=...)``; the world
 records the SDK calls it got in `calls` (name, args). Tested through the driver
-(tests/test_vector.py).
+(tests/test_vector.py; on the wall clock behind a sim host: tests/test_robot_kill_mobile.py).
 """
 
 from __future__ import annotations
 
+import collections
 import math
+import time
 import types
 from dataclasses import dataclass
 from typing import Any
@@ -60,12 +74,16 @@ class SimulatedVector(CallRecorder):
     """A Vector in the charger arena: the world behind the `anki_vector.Robot` fake.
 
     State: position (x, y) m, heading (rad, 0 = facing the charger wall), wheel speeds (mm/s).
-    `cycle`: simulated seconds per `set_wheel_motors` call. Flags set by `inject`.
+    `cycle`: simulated seconds per `set_wheel_motors` call (``clock="step"``). Flags set by
+    `inject`. `connections`: the SDK connections open (`connected`: any).
     """
 
     def __init__(self, cycle: float = 0.1, image_size: tuple[int, int] = (90, 160),
-                 scene: ChargerScene | None = None) -> None:
+                 scene: ChargerScene | None = None, clock: str = "step") -> None:
         super().__init__()
+        if clock not in ("step", "wall"):
+            raise ValueError(f"clock must be 'step' or 'wall', got {clock!r}")
+        self.clock = clock
         self.cycle = float(cycle)
         self.scene = scene if scene is not None else ChargerScene()
         self.x = self.scene.half - self.scene.start
@@ -74,13 +92,46 @@ class SimulatedVector(CallRecorder):
         self.left = 0.0
         self.right = 0.0
         self.time = 0.0
-        self.connected = False
+        self.connections = 0
+        self.lost = 0
         self.feed = False
         self.head_angle = 0.0
         self.flags = {"cliff": False, "picked_up": False, "on_charger": False}
         self.camera = PinholeCamera(image_size, VECTOR_HFOV)
         self.image_id = 0
         self._image_cache: tuple[Any, np.ndarray] | None = None
+        self._ticked: float | None = None
+        #: (time.monotonic(), left, right) at each change of the wheel speeds (the newest).
+        self.wheel_log: collections.deque[tuple[float, float, float]] = collections.deque(
+            maxlen=10000)
+
+    @property
+    def connected(self) -> bool:
+        return self.connections > 0
+
+    def set_wheels(self, left: float, right: float) -> None:
+        """Set the wheel speeds (mm/s), logged in `wheel_log` when they change."""
+        left, right = float(left), float(right)
+        if (left, right) != (self.left, self.right):
+            self.wheel_log.append((time.monotonic(), left, right))
+        self.left, self.right = left, right
+
+    def tick(self, now: float) -> None:
+        """The wall clock (``clock="wall"``): run the wheels up to `now` (`time.monotonic()`)."""
+        if self.clock != "wall":
+            return
+        if self._ticked is not None and now > self._ticked:
+            if self.left or self.right:
+                self.drive(self.left, self.right, now - self._ticked)
+            else:
+                self.time += now - self._ticked
+        self._ticked = now
+
+    def disconnected(self, connection: int) -> None:
+        """A connection was lost without a disconnect (its process died): no motor timeout,
+        so the wheels keep their speeds."""
+        self.lost += 1
+        self.record("connection_lost", connection)
 
     def inject(self, **flags: bool) -> None:
         """Set status flags (cliff, picked_up, on_charger); a cliff or a pick-up stops the
@@ -90,7 +141,7 @@ class SimulatedVector(CallRecorder):
                 raise KeyError(name)
             self.flags[name] = bool(value)
         if self.flags["cliff"] or self.flags["picked_up"]:
-            self.left = self.right = 0.0
+            self.set_wheels(0.0, 0.0)
 
     def drive(self, left_mmps: float, right_mmps: float, duration: float) -> None:
         """Integrate the differential drive (exact arcs) for `duration`; walls stop it."""
@@ -147,7 +198,7 @@ class SimulatedVector(CallRecorder):
         """A stand-in for the `anki_vector` module: Robot and util."""
         world = self
         return types.SimpleNamespace(
-            Robot=lambda serial=None, *a, **k: SimulatedVectorRobot(world, serial),
+            Robot=lambda serial=None, *a, **k: SimulatedVectorRobot(world, serial, **k),
             util=vector_util,
             exceptions=types.SimpleNamespace(VectorException=RuntimeError),
         )
@@ -182,28 +233,38 @@ vector_util = types.SimpleNamespace(
 
 
 class _Motors:
-    def __init__(self, world: SimulatedVector) -> None:
+    def __init__(self, world: SimulatedVector, robot: SimulatedVectorRobot) -> None:
         self.world = world
+        self.robot = robot
+
+    def _check(self) -> None:
+        if not self.robot.connected:
+            raise RuntimeError("Vector: not connected")
+        if not self.robot.has_control:
+            raise RuntimeError("VectorControlException: this call requires behavior control")
 
     def set_wheel_motors(self, left_wheel_speed: float, right_wheel_speed: float,
                          left_wheel_accel: float = 0.0, right_wheel_accel: float = 0.0) -> None:
-        """Drive the treads at these speeds (mm/s) until told otherwise; the simulated clock
-        advances one command cycle."""
+        """Drive the treads at these speeds (mm/s) until told otherwise; on the step clock the
+        simulated clock advances one command cycle."""
         w = self.world
         w.record("set_wheel_motors", float(left_wheel_speed), float(right_wheel_speed))
-        if not w.connected:
-            raise RuntimeError("Vector: not connected")
+        self._check()
+        step = w.clock == "step"
         if w.flags["cliff"] or w.flags["picked_up"]:
-            w.left = w.right = 0.0
-            w.time += w.cycle
+            w.set_wheels(0.0, 0.0)
+            if step:
+                w.time += w.cycle
             return
-        w.left, w.right = float(left_wheel_speed), float(right_wheel_speed)
-        w.drive(w.left, w.right, w.cycle)
+        w.set_wheels(left_wheel_speed, right_wheel_speed)
+        if step:
+            w.drive(w.left, w.right, w.cycle)
 
     def stop_all_motors(self) -> None:
         w = self.world
         w.record("stop_all_motors")
-        w.left = w.right = 0.0
+        self._check()
+        w.set_wheels(0.0, 0.0)
 
 
 class _Behavior:
@@ -217,7 +278,7 @@ class _Behavior:
         mmps = math.copysign(abs(speed.speed_mmps), distance.distance_mm)
         duration = abs(distance.distance_mm) / max(abs(speed.speed_mmps), 1e-9)
         w.drive(mmps, mmps, duration)
-        w.left = w.right = 0.0
+        w.set_wheels(0.0, 0.0)
 
     def turn_in_place(self, angle: Angle, speed: Angle = Angle(0.0), accel: Angle = Angle(0.0),
                       angle_tolerance: Angle = Angle(0.0), is_absolute: bool = False,
@@ -229,7 +290,7 @@ class _Behavior:
         rate = speed.radians if speed.radians > 0 else math.radians(100.0)
         w.heading = (target + math.pi) % (2 * math.pi) - math.pi
         w.time += abs(turn) / rate
-        w.left = w.right = 0.0
+        w.set_wheels(0.0, 0.0)
 
     def set_head_angle(self, angle: Angle, **_: Any) -> None:
         self.world.record("set_head_angle", angle.radians)
@@ -318,27 +379,58 @@ class _Pose:
     rotation: _Rotation
 
 
-class SimulatedVectorRobot:
-    """`anki_vector.Robot` over a `SimulatedVector` (millimetres, as the SDK's poses)."""
+class _Connection:
+    """`robot.conn`: behaviour control of one SDK connection."""
 
-    def __init__(self, world: SimulatedVector, serial: str | None) -> None:
+    def __init__(self, robot: SimulatedVectorRobot) -> None:
+        self.robot = robot
+
+    def request_control(self, behavior_control_level: Any = "default",
+                        timeout: float = 10.0) -> None:
+        self.robot.world.record("request_control", str(behavior_control_level))
+        self.robot.has_control = True
+
+    def release_control(self, timeout: float = 10.0) -> None:
+        self.robot.world.record("release_control")
+        self.robot.has_control = False
+
+
+class SimulatedVectorRobot:
+    """`anki_vector.Robot` over a `SimulatedVector` (millimetres, as the SDK's poses): one SDK
+    connection. `behavior_control_level`: None connects without behaviour control (as the
+    SDK)."""
+
+    def __init__(self, world: SimulatedVector, serial: str | None,
+                 behavior_control_level: Any = "default", **_: Any) -> None:
         self.world = world
         self.serial = serial
-        self.motors = _Motors(world)
+        self.behavior_control_level = behavior_control_level
+        self.connected = False
+        self.has_control = False
+        self.motors = _Motors(world, self)
         self.behavior = _Behavior(world)
         self.status = _Status(world)
         self.camera = _Camera(world)
+        self.conn = _Connection(self)
 
     def connect(self, timeout: int = 10) -> None:
-        self.world.record("connect", self.serial)
-        self.world.connected = True
+        w = self.world
+        w.record("connect", self.serial)
+        if not self.connected:
+            self.connected = True
+            w.connections += 1
+        self.has_control = self.behavior_control_level is not None
 
     def disconnect(self) -> None:
         w = self.world
         w.record("disconnect")
-        w.connected = False
-        w.feed = False
-        w.left = w.right = 0.0
+        if self.connected:
+            self.connected = False
+            w.connections -= 1
+        if self.has_control:       # the robot's own behaviours take over: the wheels stop
+            w.feed = False
+            w.set_wheels(0.0, 0.0)
+        self.has_control = False
 
     @property
     def pose(self) -> _Pose:
