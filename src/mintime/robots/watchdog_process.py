@@ -166,8 +166,9 @@ class WatchdogProcess:
         """A clean close: the watchdog exits without a stop (waited for; idempotent)."""
         fd, self._fd = self._fd, None
         if fd is not None:
+            # Non-blocking: a watchdog that stopped reading must not hang the close (it then
+            # gets EOF without CLOSE, and is killed if it overstays).
             with contextlib.suppress(OSError):
-                os.set_blocking(fd, True)
                 os.write(fd, CLOSE)
             os.close(fd)
         self._reap()
