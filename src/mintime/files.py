@@ -7,7 +7,9 @@ unreadable or malformed raises `UserError` with one line naming it.
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import errno
 import io
 import os
 from collections.abc import Iterable, Sequence
@@ -16,14 +18,46 @@ from typing import Any
 
 from mintime.errors import UserError
 
+#: OS errors that say a path is wrong (missing, not a directory, not writable), not the disk.
+USER_PATH_ERRORS = (FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError)
+
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write `path` atomically and durably: a temporary file beside it, fsync, rename, fsync of
+    the folder (the rename itself survives a power cut once this returns).
+
+    A write the disk refuses (full, over quota, an I/O error) is a UserError naming the file;
+    the temporary file is removed and `path` is as it was."""
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as error:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        if isinstance(error, USER_PATH_ERRORS):  # the caller's to report (a path the user gave)
+            raise
+        raise UserError(f"cannot write {path}: {error.strerror or error}") from None
+    fsync_folder(path.parent)
+
+
+def fsync_folder(folder: Path) -> None:
+    """Flush `folder`'s entries (a rename or a new file in it) to the disk. Filesystems that
+    cannot fsync a directory (some network ones) are left as they are."""
+    try:
+        fd = os.open(folder, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError as error:
+        if error.errno not in (errno.EINVAL, errno.ENOTSUP, errno.EBADF):
+            raise UserError(f"cannot write {folder}: {error.strerror or error}") from None
+    finally:
+        os.close(fd)
 
 
 def atomic_write_text(path: Path, text: str) -> None:
