@@ -277,20 +277,26 @@ def command(args: argparse.Namespace) -> int:
 
 
 def load_policy(path: Path) -> Any:
-    """The policy of a snapshot file, as a SAC agent that can act."""
-    import torch
-
+    """The policy of a snapshot file, as a SAC agent that can act. The file is read with
+    `mintime.rundir.load_state` (tensors and plain data only: no code in it runs); anything
+    that is not a snapshot is a UserError naming the file."""
     from mintime.agents.sac import SAC
+    from mintime.rundir import load_state
+    from mintime.runtime import one_line
 
     try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
+        state = load_state(Path(path))
         if state.get("agent") == "PixelSAC":
             from mintime.agents.pixel_sac import PixelSAC
 
             return PixelSAC.from_policy_state_dict(state["policy"])
         return SAC.from_policy_state_dict(state["policy"])
-    except (OSError, RuntimeError, KeyError, EOFError, TypeError) as error:
-        raise UserError(f"{path}: not a readable snapshot ({error})") from None
+    except OSError as error:
+        raise UserError(f"cannot read snapshot {path}: {error.strerror or error}") from None
+    except KeyError as error:
+        raise UserError(f"{path}: not a snapshot (it lacks {error})") from None
+    except (ValueError, RuntimeError, TypeError, AttributeError, IndexError) as error:
+        raise UserError(f"{path}: not a readable snapshot ({one_line(error)})") from None
 
 
 def write_evaluation(run_dir: str | Path, snapshots: list[int] | None = None, episodes: int = 500,

@@ -42,9 +42,18 @@ import torch
 
 from mintime.config import TrainConfig
 from mintime.errors import TrainingDiverged, UserError
+from mintime.runtime import one_line
 
 #: The losses and statistics of one update, in the order they are summed and logged.
 METRIC_KEYS = ("critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q_mean")
+#: What `Learner.state_dict` holds that every agent and buffer has (dotted paths): a
+#: checkpoint that lacks one is invalid (`mintime.rundir.RunDir.load_checkpoint`).
+LEARNER_STATE_KEYS = (
+    *(f"agent.{k}" for k in ("act_dim", "config", "actor", "critic", "target_critic",
+                             "log_alpha", "actor_opt", "critic_opt", "alpha_opt", "update_gen",
+                             "act_gen")),
+    *(f"buffer.{k}" for k in ("capacity", "act_dim", "size", "rng_state")),
+    "learner.updates", "learner.received")
 
 
 def seeds(seed: int) -> dict[str, int]:
@@ -202,15 +211,22 @@ class Learner:
                 "torch_rng": torch.get_rng_state()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.agent.load_state_dict(state["agent"])
-        self.buffer.load_state_dict(state["buffer"])
-        self.updates = state["learner"]["updates"]
-        self.received = state["learner"]["received"]
-        if "metric_sum" in state:
-            self.metric_sum = state["metric_sum"].to(self.device)
-            self.metric_count = state["metric_count"]
-        if "torch_rng" in state:
-            torch.set_rng_state(state["torch_rng"])
+        """Restore `state_dict`; a UserError (one line) for a state that does not fit."""
+        try:
+            self.agent.load_state_dict(state["agent"])
+            self.buffer.load_state_dict(state["buffer"])
+            self.updates = int(state["learner"]["updates"])
+            self.received = int(state["learner"]["received"])
+            if "metric_sum" in state:
+                self.metric_sum = state["metric_sum"].to(self.device)
+                self.metric_count = int(state["metric_count"])
+            if "torch_rng" in state:
+                torch.set_rng_state(state["torch_rng"])
+        except KeyError as error:
+            raise UserError(f"the checkpoint's learner state lacks {error}") from None
+        except (TypeError, ValueError, RuntimeError, AttributeError, IndexError) as error:
+            raise UserError(f"the checkpoint's learner state does not fit this run "
+                            f"({one_line(error, True)})") from None
 
     def snapshot(self, env_steps: int) -> dict[str, Any]:
         """A policy snapshot's payload (`snapshots/step_N.pt`): what `mintime evaluate` and

@@ -27,7 +27,7 @@ from typing import Any
 from mintime.config import TrainConfig
 from mintime.curriculum import parse_curriculum
 from mintime.errors import UserError
-from mintime.learner import Learner, resolve_device, seeds
+from mintime.learner import LEARNER_STATE_KEYS, Learner, resolve_device, seeds
 from mintime.loops.actor import ActorLoop
 from mintime.loops.handles import LearnerHandle, LocalLearner, PolicyOnly
 from mintime.realtime import Pacer
@@ -50,16 +50,30 @@ def resume(run_dir: str | Path, steps: int | None = None, quiet: bool = False,
            token: str | None = None, own_process: bool = True) -> int:
     """Continue the run in `run_dir` from its newest valid checkpoint (`steps`: a new budget)."""
     run = RunDir.open(run_dir)
+    if (run.path / "learner.json").is_file():
+        raise UserError(f"{run.path} is the run directory of a learner (mintime learner), not "
+                        f"of mintime train: continue it with mintime learner --resume")
     config = run.config()
-    if steps is not None:
+    state = run.load_checkpoint(checkpoint_keys(config))
+    if steps is not None:  # written with the run's first write: a refused resume changes nothing
         config = config.replace(steps=steps)
-        run.write_config(config)
-    state = run.load_checkpoint()
+        run.stage_config(config)
     config = choose_time_limit(config, run)  # a run stopped during its diagnostic
     if state is None:
         print(f"warning: {run.path} has no checkpoint; starting it again from step 0",
               file=sys.stderr)
     return build_loop(config, run, quiet, token, own_process).train(state, resuming=True)
+
+
+def checkpoint_keys(config: TrainConfig) -> tuple[str, ...]:
+    """What a checkpoint of `config`'s run must hold to be resumed (`RunDir.load_checkpoint`
+    skips one that lacks any): the actor loop's state and its mode's learner's."""
+    keys = ("counters.step", "counters.env_steps", "env", "obs", "recent", "logs")
+    if config.mode == "remote-local":
+        return (*keys, "agent", "transport.stream", "transport.sent", "transport.unpersisted")
+    if config.mode in ("async", "remote"):
+        keys = (*keys, "actor_act_gen")
+    return (*keys, *LEARNER_STATE_KEYS)
 
 
 def build_loop(config: TrainConfig, run: RunDir, quiet: bool = False, token: str | None = None,

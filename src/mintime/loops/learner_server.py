@@ -36,7 +36,7 @@ import numpy as np
 
 from mintime.config import TrainConfig
 from mintime.errors import TrainingDiverged, UserError
-from mintime.learner import METRIC_KEYS, Learner, resolve_device
+from mintime.learner import LEARNER_STATE_KEYS, METRIC_KEYS, Learner, resolve_device
 from mintime.remote.endpoints import LearnerEndpoint
 from mintime.remote.payloads import policy_arrays, transition_rows
 from mintime.remote.spaces import from_json_bytes, space_from_dict
@@ -48,6 +48,9 @@ from mintime.runtime import stop_signals
 PUBLISH_INTERVAL = 0.1
 #: Seconds the learner keeps answering after the robot's run ended (its last acks).
 LINGER = 2.0
+#: What a learner's checkpoint must hold to be resumed (one that lacks any is skipped).
+LEARNER_CHECKPOINT_KEYS = (*LEARNER_STATE_KEYS, "policy_version", "stream", "hello.config",
+                           "hello.spaces", "log_offset", "wall_time")
 LEARNER_COLUMNS = ("transitions_received", "updates", *METRIC_KEYS, "updates_per_second",
                    "wall_time")
 
@@ -73,7 +76,10 @@ class LearnerServer:
         received = 0
         if resume:
             self.run = RunDir.open(self.run_dir)  # a UserError if there is no learner run here
-            state = self.run.load_checkpoint()
+            if (self.run.path / "episodes.csv").is_file():
+                raise UserError(f"{self.run_dir} is the run directory of mintime train, not of "
+                                f"a learner: continue it with mintime train --resume")
+            state = self.run.load_checkpoint(LEARNER_CHECKPOINT_KEYS)
             if state is None:
                 raise UserError(f"{self.run_dir} has no learner checkpoint yet; start it again "
                                 "without --resume (after removing the directory)")
