@@ -1,8 +1,10 @@
 """Whole-file reads and writes: atomic writes, CSV tables, YAML files.
 
-Every whole-file write is atomic (a temporary file, fsync, then rename), so a crash at any
-moment leaves either the old file or the new one. Reading a user's file that is missing,
-unreadable or malformed raises `UserError` with one line naming it.
+Every whole-file write is atomic and durable (a temporary file, fsync, rename, fsync of the
+folder), so a crash or a power cut at any moment leaves either the old file or the new one; a
+write the disk refuses (full) is a `UserError` naming the file, with no temporary file left.
+Reading a user's file that is missing, unreadable or malformed raises `UserError` with one line
+naming it.
 """
 
 from __future__ import annotations

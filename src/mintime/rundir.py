@@ -55,6 +55,7 @@ from mintime.files import (  # noqa: F401 - re-exported for older imports
     atomic_write_text,
     csv_cell,
     csv_line,
+    fsync_folder,
     read_csv,
     write_csv,
 )
@@ -167,6 +168,8 @@ class RunDir:
             for file in (path, path.with_suffix(".sha256")):
                 if file.exists():
                     os.replace(file, file.with_name(file.name + SET_ASIDE))
+        if self._set_aside:
+            fsync_folder(self.checkpoints)
         self._set_aside = []
         if self._staged_config is not None:
             self.write_config(self._staged_config)
@@ -216,7 +219,7 @@ class RunDir:
         """
         required = tuple(required)
         steps = self.checkpoint_steps()
-        problems: list[tuple[Path, str]] = []
+        problems: list[tuple[Path, str, bool]] = []  # (file, reason, its contents are bad)
         for step in reversed(steps):
             path = self.checkpoints / f"step_{step}.pt"
             try:
@@ -225,17 +228,17 @@ class RunDir:
                 if missing:
                     raise ValueError(f"it lacks {', '.join(map(repr, missing))}")
             except OSError as error:
-                problems.append((path, f"cannot read it: {error.strerror or error}"))
+                problems.append((path, f"cannot read it: {error.strerror or error}", False))
                 continue
             except ValueError as error:
-                problems.append((path, str(error)))
+                problems.append((path, str(error), True))
                 continue
-            for skipped, reason in problems:
+            for skipped, reason, _ in problems:
                 print(f"warning: skipping checkpoint {skipped}: {reason}", file=sys.stderr)
-            self._set_aside = [p for p, _ in problems if p.is_file()]
+            self._set_aside = [p for p, _, bad in problems if bad]
             return state
         if steps:
-            reasons = "; ".join(f"{p.name}: {reason}" for p, reason in problems)
+            reasons = "; ".join(f"{p.name}: {reason}" for p, reason, _ in problems)
             raise UserError(f"no valid checkpoint in {self.checkpoints} ({reasons})")
         return None
 
