@@ -25,6 +25,10 @@ FAST = ["--env", "dot-reacher-easy", "--env-kwargs", "pos_tolerance:0.5", "vel_t
         "--threads", "1", "--quiet"]
 
 
+#: The shared token of the remote tests (a real one needs 16 non-whitespace characters).
+TOKEN = "test-token-0123456789"
+
+
 # -- processes ------------------------------------------------------------------------------
 def spawn(*args: str, stdout: bool = False) -> subprocess.Popen:
     """`python -m mintime ARGS...` in its own process; stderr kept for the assertions, stdout

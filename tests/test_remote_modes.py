@@ -14,6 +14,7 @@ processes on loopback sockets (the transport itself is tested in test_transport.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import signal
 import threading
@@ -26,9 +27,25 @@ import zmq
 
 from mintime.agents.configs import SACConfig
 from mintime.remote import wire
-from tests.helpers import FAST, finish, free_port, read_rows, spawn, wait_for, without_clock
+from mintime.remote.sockets import recv_message, socket_options
+from tests.helpers import (
+    FAST,
+    TOKEN,
+    finish,
+    free_port,
+    read_rows,
+    spawn,
+    wait_for,
+    without_clock,
+)
 
-TOKEN = "test-token"
+
+def keyed_socket(address: str) -> zmq.Socket:
+    """A DEALER that passes the connection's handshake (it holds the token)."""
+    sock = zmq.Context.instance().socket(zmq.DEALER)
+    socket_options(sock, wire.DEFAULT_MAX_MESSAGE_BYTES, wire.token_key(TOKEN), server=False)
+    sock.connect(address)
+    return sock
 
 
 def read_json(path: Path) -> dict:
@@ -100,39 +117,66 @@ def test_learner_killed_and_resumed_loses_and_repeats_nothing(tmp_path):
 
 
 def _rogue(address: str, stop: threading.Event, sent: list[int]) -> None:
-    """Bad peers: no MAC, a wrong token, garbage, a signed message that is malformed."""
+    """Bad peers: no MAC, a wrong token, garbage, a signed message that is malformed (each
+    passing the connection's handshake), and a peer without the token (it never gets past it)."""
     context = zmq.Context.instance()
-    good = wire.encode(wire.token_key(TOKEN), wire.PING, 0, None, {"stream": "x"})
-    malformed = [good[0], b"\x81\xa1v\x01"]  # the header is msgpack but not a header
-    messages = [good[1:], wire.encode(wire.token_key("wrong"), wire.PING, 0, None,
-                                      {"stream": "x"}), [b"garbage"] * 3, malformed]
-    socks = [context.socket(zmq.DEALER) for _ in messages]
-    for sock in socks:
-        sock.setsockopt(zmq.LINGER, 0)
-        sock.connect(address)
+    good = wire.encode(wire.token_key(TOKEN), wire.PING, 0, None, {"stream": "x"})[0]
+    header = b"\x81\xa1v\x02"  # msgpack, but not a header
+    length = len(header).to_bytes(4, "little")
+    malformed = wire._mac(wire.token_key(TOKEN), [length, header]) + length + header
+    messages = [[good[32:]], wire.encode(wire.token_key("a-wrong-token-0123"), wire.PING, 0,
+                                         None, {"stream": "x"}), [b"garbage"] * 3, [malformed]]
+    socks = [keyed_socket(address) for _ in messages]
+    stranger = context.socket(zmq.DEALER)
+    stranger.setsockopt(zmq.LINGER, 0)
+    stranger.connect(address)
     while not stop.wait(0.05):
         for sock, frames in zip(socks, messages, strict=True):
             sock.send_multipart(frames)
             sent[0] += 1
-        for sock in socks:
+        with contextlib.suppress(zmq.Again):
+            stranger.send_multipart([good], zmq.NOBLOCK)
+        for sock in [*socks, stranger]:
             assert not sock.poll(0)  # a rejected peer gets no reply
-    for sock in socks:
+    for sock in [*socks, stranger]:
         sock.close()
 
 
+def robot_updates(run_dir: Path) -> int:
+    """The policy version the robot side acted with at its last metrics row (0 before one)."""
+    try:
+        return max([int(row["updates"]) for row in read_rows(run_dir / "metrics.csv")] + [0])
+    except (OSError, KeyError, ValueError):
+        return 0
+
+
 def test_bad_token_and_malformed_messages_are_rejected_without_disturbing_training(tmp_path):
+    """On a busy machine the learner's first policy may take long to come: the robot side acts
+    until it has one (seen in its metrics), is stopped, and is resumed for a last few steps
+    (its stream continues), so the test waits for the event, not for a speed."""
     address = f"tcp://127.0.0.1:{free_port()}"
     learner_dir, robot_dir = tmp_path / "learner", tmp_path / "robot"
     serve = learner(address, learner_dir)
-    run = robot(address, robot_dir, 1500, 0.004)
+    run = robot(address, robot_dir, 1_000_000, 0.004, "--log-every", "100")
     stop, sent = threading.Event(), [0]
     thread = threading.Thread(target=_rogue, args=(address, stop, sent))
     thread.start()
     try:
-        status, err = finish(run)
+        wait_for(lambda: robot_updates(robot_dir) > 0 and sent[0] >= 40, timeout=300,
+                 what="a policy back at the robot through the noise", process=run)
+        run.send_signal(signal.SIGTERM)
+        assert finish(run)[0] == 0
+        step = newest_checkpoint(robot_dir)["counters"]["step"]
+        run = spawn("train", "--resume", str(robot_dir), "--steps", str(step + 100),
+                    "--token", TOKEN, "--quiet")
+        status, err = finish(run, timeout=300)
     finally:
         stop.set()
         thread.join()
+        if run.poll() is None:
+            run.kill()
+        if serve.poll() is None and stop.is_set() and run.returncode != 0:
+            serve.kill()
     assert status == 0, err
     assert finish(serve)[0] == 0
     robot_summary = read_json(robot_dir / "summary.json")
@@ -192,6 +236,34 @@ def test_remote_env_gives_the_local_episodes_before_learning(tmp_path):
     assert episodes("remote") and episodes("remote") == episodes("local")
 
 
+class HandClient:
+    """An env-server client made by hand (a keyed socket in its own session)."""
+
+    def __init__(self, address: str, client: str = "c") -> None:
+        self.key, self.client = wire.token_key(TOKEN), client
+        self.sock = keyed_socket(address)
+        self.server = ""
+
+    def frames(self, seq: int, method: str, arrays=None, **meta) -> list[bytes]:
+        return wire.encode(self.key, wire.CALL, seq, arrays,
+                           {"client": self.client, "method": method, **meta},
+                           session=self.client, to=self.server, n=seq)
+
+    def call(self, frames: list[bytes], timeout_ms: int = 5000) -> wire.Message | None:
+        self.sock.send_multipart(frames)
+        if not self.sock.poll(timeout_ms):
+            return None
+        reply = wire.decode(self.key, self.sock.recv_multipart(), 1 << 20,
+                            frozenset([wire.REPLY]))
+        self.server = reply.session
+        return reply
+
+
+def make_request(env: str = "dot-reacher-easy") -> np.ndarray:
+    return np.frombuffer(json.dumps({"env": env, "options": {}, "seed": 0}).encode(),
+                         np.uint8).copy()
+
+
 def test_env_server_answers_a_resent_request_from_its_cache_and_ignores_bad_tokens():
     from mintime.remote.env_server import EnvServer, RemoteGoalEnv
 
@@ -201,32 +273,20 @@ def test_env_server_answers_a_resent_request_from_its_cache_and_ignores_bad_toke
     def handle() -> None:  # serve()'s loop, without its signal handlers (main thread only)
         while not stop.is_set():
             if server._socket.poll(20):
-                server._handle(server._socket.recv_multipart())
+                server._handle(*recv_message(server._socket, routed=True))
 
     thread = threading.Thread(target=handle)
     thread.start()
     try:
         # A request sent twice (its reply lost, say) is answered twice, stepped once.
-        key = wire.token_key(TOKEN)
-        client = zmq.Context.instance().socket(zmq.DEALER)
-        client.setsockopt(zmq.LINGER, 0)
-        client.connect(server.address)
-        request = np.frombuffer(json.dumps({"env": "dot-reacher-easy", "options": {},
-                                            "seed": 0}).encode(), np.uint8).copy()
-        calls = [wire.encode(key, wire.CALL, 1, {"request": request},
-                             {"client": "c", "method": "make"}),
-                 wire.encode(key, wire.CALL, 2, None, {"client": "c", "method": "reset"}),
-                 *[wire.encode(key, wire.CALL, 3, {"action": np.ones(2, np.float32)},
-                               {"client": "c", "method": "step"})] * 2,
-                 wire.encode(key, wire.CALL, 4, {"action": np.ones(2, np.float32)},
-                             {"client": "c", "method": "step"})]
-        replies = []
-        for frames in calls:
-            client.send_multipart(frames)
-            assert client.poll(5000)
-            replies.append(wire.decode(key, client.recv_multipart(), 1 << 20,
-                                       frozenset([wire.REPLY])))
-        client.close()
+        client = HandClient(server.address)
+        assert client.call(client.frames(0, "hello")) is not None
+        calls = [client.frames(1, "make", {"request": make_request()}),
+                 client.frames(2, "reset"),
+                 *[client.frames(3, "step", {"action": np.ones(2, np.float32)})] * 2,
+                 client.frames(4, "step", {"action": np.ones(2, np.float32)})]
+        replies = [client.call(frames) for frames in calls]
+        client.sock.close()
         assert server.requests == 4  # the repeat came from the cache
         obs = [r.arrays["obs"] for r in replies[1:]]
         np.testing.assert_array_equal(obs[1], obs[2])
@@ -236,9 +296,11 @@ def test_env_server_answers_a_resent_request_from_its_cache_and_ignores_bad_toke
         first, _ = env.reset()
         assert env.step(np.zeros(2))[4]["goal_reached"] in (True, False)
         env.close()
+        served = server.requests
         with pytest.raises(wire.TransportError, match="did not answer"):
-            RemoteGoalEnv(server.address, "wrong", "dot-reacher-easy", {}, 0, call_timeout=0.5)
-        assert sum(server._rejections.values()) >= 1
+            RemoteGoalEnv(server.address, "a-wrong-token-0123", "dot-reacher-easy", {}, 0,
+                          call_timeout=0.5)
+        assert server.requests == served  # (it never got past the connection's handshake)
         assert first.shape == (4,)
     finally:
         stop.set()

@@ -6,6 +6,7 @@ Real ZeroMQ sockets on 127.0.0.1 throughout; the learner-crash test kills a real
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import logging
 import os
 import signal
@@ -35,10 +36,51 @@ from mintime.remote import (
     token_key,
     wire,
 )
+from mintime.remote.sockets import socket_options
+from tests.helpers import TOKEN, free_port, wait_for
 
-TOKEN = "s3cret-token"
 KEY = token_key(TOKEN)
 LOOPBACK = "tcp://127.0.0.1:*"
+
+
+def keyed_socket(address: str, token: str = TOKEN) -> zmq.Socket:
+    """A DEALER that passes the connection's handshake (it holds the token), sending anything."""
+    sock = zmq.Context.instance().socket(zmq.DEALER)
+    socket_options(sock, wire.DEFAULT_MAX_MESSAGE_BYTES, token_key(token), server=False)
+    sock.connect(address)
+    return sock
+
+
+class HandPeer:
+    """A robot side made by hand: a keyed socket in a session of its own."""
+
+    def __init__(self, address: str, stream: str = "s") -> None:
+        self.sock = keyed_socket(address)
+        self.session, self.stream = os.urandom(8).hex(), stream
+        self.n = self.learner_n = 0
+        self.learner = ""
+
+    def frames(self, type_: str, seq: int, arrays=None, meta=None) -> list[bytes]:
+        self.n += 1
+        return encode(KEY, type_, seq, arrays, {"stream": self.stream, **(meta or {})},
+                      session=self.session, to=self.learner, n=self.n, echo=self.learner_n)
+
+    def send(self, type_: str, seq: int, arrays=None, meta=None) -> None:
+        self.sock.send_multipart(self.frames(type_, seq, arrays, meta))
+
+    def recv(self) -> wire.Message:
+        message = decode(KEY, self.sock.recv_multipart())
+        self.learner, self.learner_n = message.session, message.n
+        return message
+
+    def join(self, learner: LearnerEndpoint) -> None:
+        """Learn the learner's session (its answer to a first ping)."""
+        self.send("ping", 0)
+        wait_for(lambda: learner.poll(0.01) is not None and self.sock.poll(0), 10)
+        self.recv()
+
+    def close(self) -> None:
+        self.sock.close()
 
 
 def transition(seq: int) -> dict[str, np.ndarray]:
@@ -76,12 +118,6 @@ def pump(
         robot.poll(0)
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 # --- the wire format ---------------------------------------------------------------------------
 
 DTYPES = ["bool", "uint8", "int8", "uint16", "int16", "uint32", "int32", "uint64", "int64",
@@ -97,7 +133,7 @@ def test_round_trip_keeps_every_dtype_shape_and_value() -> None:
     arrays["big_endian"] = np.arange(5, dtype=">f8")
     arrays["strided"] = np.arange(20, dtype=np.int32).reshape(4, 5)[:, ::2]
     meta = {"persisted": 7, "incarnation": "ab12", "rate": 0.5, "flag": True, "none": None}
-    frames = [bytes(f) for f in encode(KEY, "policy", 42, arrays, meta)]
+    frames = encode(KEY, "policy", 42, arrays, meta)
     message = decode(KEY, frames)
     assert (message.type, message.seq, message.meta) == ("policy", 42, meta)
     assert list(message.arrays) == list(arrays)
@@ -115,18 +151,25 @@ def test_encode_refuses_what_cannot_cross_the_wire() -> None:
         encode(KEY, "policy", 0, {"c": np.zeros(2, np.complex64)})
     with pytest.raises(ValueError, match="unknown message type"):
         encode(KEY, "shell", 0)
-    with pytest.raises(ValueError, match="empty"):
-        token_key("")
+    for weak in ("", " ", "short-token", " a b c d e f g h i j k l m n o "):
+        with pytest.raises(UserError, match=r"16 non-whitespace characters.*secrets"):
+            token_key(weak)
 
 
-def signed(header: object, bodies: list[bytes] = (), key: bytes = KEY) -> list[bytes]:
-    """A correctly signed message with any header (what a buggy peer with the token sends)."""
-    h = msgpack.packb(header, use_bin_type=True)
-    return [wire._mac(key, [h, *bodies]), h, *bodies]
+def signed(header: object, body: bytes = b"", key: bytes = KEY,
+           header_bytes: bytes | None = None) -> list[bytes]:
+    """A correctly signed message with any header (what a buggy peer with the token sends);
+    a map header's ``body`` of "auto" becomes the body's true length and digest."""
+    if isinstance(header, dict) and header.get("body") == "auto":
+        header = {**header, "body": [len(body), hashlib.sha256(body).digest()]}
+    h = msgpack.packb(header, use_bin_type=True) if header_bytes is None else header_bytes
+    length = len(h).to_bytes(4, "little")
+    return [wire._mac(key, [length, h]) + length + h + body]
 
 
 def header(**changes: object) -> dict:
-    h = {"v": 1, "type": "transitions", "seq": 0, "meta": {}, "arrays": [["x", "<f4", [2]]]}
+    h = {"v": 2, "type": "transitions", "seq": 0, "sid": "a", "to": "b", "n": 1, "echo": 0,
+         "meta": {}, "arrays": [["x", "<f4", [2]]], "body": "auto"}
     h.update(changes)
     return h
 
@@ -134,26 +177,35 @@ def header(**changes: object) -> dict:
 GOOD_BODY = np.zeros(2, np.float32).tobytes()
 
 MALFORMED = {
-    "one frame": [b"garbage"],
-    "header not msgpack": [wire._mac(KEY, [b"\xc1\xc1"]), b"\xc1\xc1"],
+    "too short": [b"garbage"],
+    "two frames": [*signed(header(), GOOD_BODY), b"more"],
+    "header not msgpack": signed(None, header_bytes=b"\xc1\xc1"),
     "header not a map": signed([1, 2, 3]),
-    "missing key": signed({"v": 1, "type": "ping", "seq": 0, "meta": {}}),
-    "extra key": signed({**header(), "pickle": b"x"}, [GOOD_BODY]),
-    "protocol version": signed(header(v=2), [GOOD_BODY]),
-    "unknown type": signed(header(type="exec"), [GOOD_BODY]),
-    "negative seq": signed(header(seq=-1), [GOOD_BODY]),
-    "float seq": signed(header(seq=1.0), [GOOD_BODY]),
-    "meta not scalar": signed(header(meta={"a": [1]}), [GOOD_BODY]),
-    "object dtype": signed(header(arrays=[["x", "|O", [2]]]), [GOOD_BODY]),
-    "native-order dtype": signed(header(arrays=[["x", "=f4", [2]]]), [GOOD_BODY]),
-    "negative dim": signed(header(arrays=[["x", "<f4", [-2]]]), [GOOD_BODY]),
-    "too many dims": signed(header(arrays=[["x", "<f4", [1] * 9]]), [b"\0" * 4]),
-    "bytes short": signed(header(arrays=[["x", "<f4", [3]]]), [GOOD_BODY]),
-    "huge shape": signed(header(arrays=[["x", "<f4", [2**62, 2**62]]]), [GOOD_BODY]),
-    "frame missing": signed(header(), []),
-    "extra frame": signed(header(), [GOOD_BODY, b"more"]),
-    "repeated name": signed(header(arrays=[["x", "<f4", [2]]] * 2), [GOOD_BODY] * 2),
-    "ext type": signed(header(seq=msgpack.ExtType(1, b"x")), [GOOD_BODY]),
+    "missing key": signed({k: v for k, v in header().items() if k != "echo"}, GOOD_BODY),
+    "extra key": signed({**header(), "pickle": b"x"}, GOOD_BODY),
+    "protocol version": signed(header(v=1), GOOD_BODY),
+    "unknown type": signed(header(type="exec"), GOOD_BODY),
+    "negative seq": signed(header(seq=-1), GOOD_BODY),
+    "float seq": signed(header(seq=1.0), GOOD_BODY),
+    "huge seq": signed(header(seq=2**64 - 1), GOOD_BODY),
+    "session not a string": signed(header(sid=7), GOOD_BODY),
+    "meta not scalar": signed(header(meta={"a": [1]}), GOOD_BODY),
+    "meta int out of range": signed(header(meta={"persisted": 2**64 - 1}), GOOD_BODY),
+    "object dtype": signed(header(arrays=[["x", "|O", [2]]]), GOOD_BODY),
+    "native-order dtype": signed(header(arrays=[["x", "=f4", [2]]]), GOOD_BODY),
+    "negative dim": signed(header(arrays=[["x", "<f4", [-2]]]), GOOD_BODY),
+    "too many dims": signed(header(arrays=[["x", "<f4", [1] * 9]]), b"\0" * 4),
+    "bytes short": signed(header(arrays=[["x", "<f4", [3]]]), GOOD_BODY),
+    "huge shape": signed(header(arrays=[["x", "<f4", [2**62, 2**62]]]), GOOD_BODY),
+    "zero by 2**64-1": signed(header(arrays=[["x", "<f4", [0, 2**64 - 1]]]), b""),
+    "zero by 2**40": signed(header(arrays=[["x", "<f4", [0, 2**40]]]), b""),
+    "body missing": signed(header(), b""),
+    "body longer": signed(header(), GOOD_BODY + b"more"),
+    "body length not the header's": [signed(header(), GOOD_BODY)[0][:-1]],
+    "body altered": [signed(header(), GOOD_BODY)[0][:-1] + b"\x01"],
+    "body not a digest": signed(header(body=[8, b"short"]), GOOD_BODY),
+    "repeated name": signed(header(arrays=[["x", "<f4", [2]]] * 2), GOOD_BODY * 2),
+    "ext type": signed(header(seq=msgpack.ExtType(1, b"x")), GOOD_BODY),
 }
 
 
@@ -164,31 +216,35 @@ def test_malformed_messages_raise_message_error(case: str) -> None:
 
 
 def test_a_correct_handmade_message_passes_the_same_checks() -> None:
-    assert decode(KEY, signed(header(), [GOOD_BODY])).arrays["x"].tolist() == [0.0, 0.0]
+    message = decode(KEY, signed(header(), GOOD_BODY))
+    assert message.arrays["x"].tolist() == [0.0, 0.0]
+    assert (message.session, message.to, message.n, message.echo) == ("a", "b", 1, 0)
+    empty = decode(KEY, signed(header(arrays=[["x", "<f4", [0, 2**31]]]), b"")).arrays["x"]
+    assert empty.shape == (0, 2**31)
 
 
 def test_unsigned_bad_token_and_altered_messages_fail_authentication() -> None:
-    frames = [bytes(f) for f in encode(KEY, "transitions", 0, {"x": np.arange(4.0)})]
+    frame = encode(KEY, "transitions", 0, {"x": np.arange(4.0)})[0]
     with pytest.raises(AuthenticationError, match="not signed"):
-        decode(KEY, [b"", *frames[1:]])
+        decode(KEY, [b""])
+    with pytest.raises(AuthenticationError, match="not signed"):
+        decode(KEY, [frame[:40]])  # a header length past the end
     with pytest.raises(AuthenticationError, match="bad signature"):
-        decode(token_key("wrong"), frames)
-    altered = [*frames[:2], b"\x01" + frames[2][1:]]
+        decode(token_key("a-wrong-token-of-20-chars"), [frame])
     with pytest.raises(AuthenticationError, match="bad signature"):
-        decode(KEY, altered)
-    recut = [frames[0], frames[1] + frames[2][:1], frames[2][1:]]  # move a byte across frames
-    with pytest.raises(AuthenticationError):
-        decode(KEY, recut)
+        decode(KEY, [frame[:40] + bytes([frame[40] ^ 1]) + frame[41:]])  # the header altered
+    with pytest.raises(AuthenticationError, match="body does not match"):
+        decode(KEY, [frame[:-1] + bytes([frame[-1] ^ 1])])  # the body altered
 
 
 def test_oversized_message_raises_before_anything_is_parsed() -> None:
-    frames = [bytes(f) for f in encode(KEY, "policy", 0, {"w": np.zeros(1000)})]
+    frames = encode(KEY, "policy", 0, {"w": np.zeros(1000)})
     with pytest.raises(OversizedMessage):
         decode(KEY, frames, max_message_bytes=4000)
     assert decode(KEY, frames, max_message_bytes=9000).arrays["w"].shape == (1000,)
-    big_header = signed(header(meta={f"k{i}": "x" * 3000 for i in range(30)}), [GOOD_BODY])
+    big = [KEY[:32].ljust(32, b"\0") + (70_000).to_bytes(4, "little") + b"\0" * 70_000]
     with pytest.raises(OversizedMessage, match="header"):
-        decode(KEY, big_header)
+        decode(KEY, big)  # (refused on its length, before its MAC is computed)
 
 
 # --- streaming ---------------------------------------------------------------------------------
@@ -219,21 +275,17 @@ def test_streamed_transitions_arrive_once_in_order_and_are_dropped_when_persiste
 
 def test_learner_drops_duplicates_and_gaps_and_keeps_an_overlap_s_new_tail() -> None:
     with LearnerEndpoint.bind(LOOPBACK, TOKEN) as learner:
-        peer = zmq.Context.instance().socket(zmq.DEALER)
-        peer.connect(learner.address)
-
-        def batch(first: int, n: int) -> None:
-            rows = np.arange(first, first + n)
-            peer.send_multipart(encode(KEY, "transitions", first, {"seq": rows}, {"stream": "s"}))
+        peer = HandPeer(learner.address)
+        peer.join(learner)
 
         got: list[int] = []
         for first, n in [(0, 10), (0, 10), (5, 10), (30, 5), (15, 5)]:
-            batch(first, n)
+            peer.send("transitions", first, {"seq": np.arange(first, first + n)})
             deadline = time.monotonic() + 5
-            while not peer.poll(0):  # every message is acknowledged, whatever it held
+            while not peer.sock.poll(0):  # every message is acknowledged, whatever it held
                 got += [s for b in learner.poll(0.01) for s in b.arrays["seq"].tolist()]
                 assert time.monotonic() < deadline
-            ack = decode(KEY, peer.recv_multipart())
+            ack = peer.recv()
             assert ack.type == "ack" and ack.seq == learner.transitions_received
         assert got == list(range(20))
         assert learner.duplicates == 10 + 5
@@ -436,6 +488,7 @@ def test_a_second_robot_is_rejected_and_cannot_mix_into_the_first_one_s_stream()
             second.send(transition(seq))
             first.send(transition(20 + seq))
         pump(learner, first, lambda: first.transitions_acknowledged == 50, received)
+        pump(learner, second, lambda: learner.rejected > 0, received)  # its pings, refused
         pump(None, second, lambda: second.learner_lost(), timeout=3)
         assert received == list(range(50))
         assert second.transitions_acknowledged == 0 and second.latest_policy() is None
@@ -485,23 +538,27 @@ def test_bad_peers_are_rejected_and_logged_while_the_good_peer_keeps_working(
     learner = LearnerEndpoint.bind(LOOPBACK, TOKEN, max_message_bytes=limit)
     robot = RobotEndpoint.connect(learner.address, TOKEN, max_message_bytes=limit)
     context = zmq.Context.instance()
-    bad = []
-    for _ in range(5):
+    strangers = []  # no token: they never get past the connection's handshake
+    for _ in range(2):
         s = context.socket(zmq.DEALER)
         s.setsockopt(zmq.LINGER, 0)
         s.connect(learner.address)
-        bad.append(s)
-    stranger, vandal, tamperer, flooder, giant = bad
-    good = [bytes(f) for f in encode(KEY, "transitions", 0, {"seq": np.arange(5)})]
-    half = np.zeros(limit // 8 // 2 + 100)  # each frame fits, both together do not
-    attacks = [
-        (stranger, [bytes(f) for f in encode(token_key("guess"), "ping", 0)]),  # wrong token
-        (stranger, good[1:]),  # unsigned
-        (vandal, [b"\x00" * 32, b"\xff" * 40]),  # garbage
-        (vandal, [b"x"]),
-        (tamperer, [*good[:2], b"\x01" + good[2][1:]]),  # a captured message, altered
-        (flooder, [bytes(f) for f in encode(KEY, "policy", 0, {"a": half, "b": half})]),
+        strangers.append(s)
+    # Peers that pass the handshake (they hold the token) but send bad messages.
+    # Peers that pass the handshake (they hold the token) but send bad messages, one kind each
+    # (so that each kind's first rejection is logged).
+    good = encode(KEY, "transitions", 0, {"seq": np.arange(5)})[0]
+    bad_messages = [
+        encode(token_key("a-guessed-token-123"), "ping", 0),  # wrong token
+        [good[32:]],  # unsigned
+        [b"\x00" * 32 + b"\xff" * 40],  # garbage
+        [b"x"],
+        [good[:-1] + b"\x01"],  # a captured message, altered
+        [good, good],  # two frames
     ]
+    attacks = [(keyed_socket(learner.address), frames) for frames in bad_messages]
+    giant = keyed_socket(learner.address)
+    keyed = [sock for sock, _ in attacks] + [giant]
     caplog.set_level(logging.WARNING, logger="mintime.remote")
     received: list[int] = []
     for seq in range(120):
@@ -509,8 +566,14 @@ def test_bad_peers_are_rejected_and_logged_while_the_good_peer_keeps_working(
         if seq % 20 == 0:
             for sock, frames in attacks:
                 sock.send_multipart(frames)
+            for stranger in strangers:  # everything, without the token's keys
+                for _, frames in attacks:
+                    with contextlib.suppress(zmq.Again):  # (it has no connection to queue on)
+                        stranger.send_multipart(frames, zmq.NOBLOCK)
         if seq % 40 == 0:  # a frame over the limit: ZeroMQ drops that peer's connection
             giant.send_multipart([np.zeros(limit // 8 + 1).tobytes()])
+            with contextlib.suppress(zmq.Again):
+                strangers[0].send_multipart([np.zeros(limit // 8 + 1).tobytes()], zmq.NOBLOCK)
         pump(learner, robot, lambda s=seq: robot.transitions_acknowledged == s + 1, received)
     pump(learner, robot, lambda: learner.rejected >= 6 * 6, received)
     time.sleep(0.1)
@@ -519,13 +582,13 @@ def test_bad_peers_are_rejected_and_logged_while_the_good_peer_keeps_working(
     assert learner.transitions_received == robot.transitions_sent == 120
     assert learner.rejected == 6 * 6  # every attack that reached it, and nothing else
     assert robot.learner_alive() and robot.rejected == 0
-    for sock in bad:  # no bad peer got an answer
+    for sock in [*keyed, *strangers]:  # no bad peer got an answer
         assert not sock.poll(0)
     logged = [r.getMessage() for r in caplog.records]
     assert any("bad signature" in m for m in logged)
     assert any("not signed" in m for m in logged)
-    assert any("exceeds the maximum" in m for m in logged)
-    for sock in bad:
+    assert any("one frame" in m for m in logged)
+    for sock in [*keyed, *strangers]:
         sock.close()
     robot.close()
     learner.close()
@@ -534,16 +597,14 @@ def test_bad_peers_are_rejected_and_logged_while_the_good_peer_keeps_working(
 def test_a_message_of_too_many_frames_is_dropped_whole() -> None:
     with LearnerEndpoint.bind(LOOPBACK, TOKEN) as learner, \
             RobotEndpoint.connect(learner.address, TOKEN) as robot:
-        peer = zmq.Context.instance().socket(zmq.DEALER)
-        peer.connect(learner.address)
-        peer.send_multipart([b""] * 100_000)
-        good = encode(KEY, "ping", 0, meta={"stream": robot.stream})
-        peer.send_multipart(good)  # then a good one
+        peer = HandPeer(learner.address, stream=robot.stream)
+        peer.sock.send_multipart([b""] * 100_000)
+        peer.send("ping", 0)  # then a good one
         deadline = time.monotonic() + 5
-        while not peer.poll(0):
+        while not peer.sock.poll(0):
             learner.poll(0.01)
             assert time.monotonic() < deadline
-        assert decode(KEY, peer.recv_multipart()).type == "ack"
+        assert peer.recv().type == "ack"
         assert learner.rejected == 1
         robot.send(transition(0))
         pump(learner, robot, lambda: robot.transitions_acknowledged == 1, [])
@@ -594,8 +655,7 @@ def test_a_published_policy_is_a_snapshot() -> None:
 
 def test_a_flood_of_bad_messages_cannot_stall_the_learner_s_poll() -> None:
     with LearnerEndpoint.bind(LOOPBACK, TOKEN) as learner:
-        peer = zmq.Context.instance().socket(zmq.DEALER)
-        peer.connect(learner.address)
+        peer = keyed_socket(learner.address)
         for _ in range(5000):
             peer.send_multipart([b"junk"])
         deadline = time.monotonic() + 5
@@ -611,8 +671,7 @@ def test_a_flood_of_bad_messages_cannot_stall_the_learner_s_poll() -> None:
 
 def test_rejections_are_logged_sparsely(caplog: pytest.LogCaptureFixture) -> None:
     with LearnerEndpoint.bind(LOOPBACK, TOKEN) as learner:
-        peer = zmq.Context.instance().socket(zmq.DEALER)
-        peer.connect(learner.address)
+        peer = keyed_socket(learner.address)
         caplog.set_level(logging.WARNING, logger="mintime.remote")
         for _ in range(150):
             peer.send_multipart([b"junk"])

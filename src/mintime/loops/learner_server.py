@@ -38,7 +38,7 @@ from mintime.config import TrainConfig
 from mintime.errors import TrainingDiverged, UserError
 from mintime.learner import METRIC_KEYS, Learner, resolve_device
 from mintime.remote.endpoints import LearnerEndpoint
-from mintime.remote.payloads import policy_arrays, transition_rows
+from mintime.remote.payloads import policy_arrays, transition_checker, transition_rows
 from mintime.remote.spaces import from_json_bytes, space_from_dict
 from mintime.remote.wire import MessageError, token_from
 from mintime.rundir import RunDir
@@ -127,6 +127,8 @@ class LearnerServer:
         """Serve until the robot's run is done (or a stop signal). A TrainingDiverged
         propagates with nothing more written."""
         self._say(f"learner: listening on {self.endpoint.address}")
+        if self.learner is not None:
+            self._check_batches()
         try:
             with stop_signals(self._on_signal):
                 self._serve()
@@ -153,7 +155,12 @@ class LearnerServer:
             can_update = learner is not None and learner.updates < learner.updates_allowed()
             batches = self.endpoint.poll(0.0 if can_update else 0.05)
             if learner is None and self.endpoint.hello is not None:
-                self._start(self.endpoint.hello, None)
+                try:
+                    self._start(self.endpoint.hello, None)
+                except UserError as error:  # a signed hello that is no run config: wait on
+                    self.endpoint.reject_hello(str(error))
+                    continue
+                self._check_batches()
                 learner = self.learner
             if learner is None:
                 continue
@@ -174,6 +181,12 @@ class LearnerServer:
                 done_at = now
             if done_at is not None and now - done_at > LINGER:
                 return
+
+    def _check_batches(self) -> None:
+        """From now on the endpoint refuses batches that are not of the hello's task."""
+        spaces = from_json_bytes(self.endpoint.hello["spaces"])
+        self.endpoint.check_batch = transition_checker(space_from_dict(spaces["observation"]),
+                                                       space_from_dict(spaces["action"]))
 
     def _on_signal(self, signum: int) -> None:
         self._stop = signum

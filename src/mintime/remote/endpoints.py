@@ -33,7 +33,7 @@ import contextlib
 import os
 import time
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,7 +41,13 @@ import zmq
 
 from mintime.errors import UserError
 from mintime.remote import wire
-from mintime.remote.sockets import MAX_FRAMES, count_rejection, recv_frames, socket_options
+from mintime.remote.sockets import (
+    NOT_ONE_FRAME,
+    bind,
+    count_rejection,
+    recv_message,
+    socket_options,
+)
 from mintime.remote.wire import (
     ACK,
     DEFAULT_MAX_MESSAGE_BYTES,
@@ -57,6 +63,14 @@ from mintime.remote.wire import (
 MAX_BATCH = 256
 #: A poll handles at most this many messages before it returns.
 MAX_MESSAGES_PER_POLL = 1000
+#: Sessions remembered as ended (their messages, replayed, are refused).
+MAX_RETIRED = 64
+#: Seconds a poll may run past its deadline (a poll(0) drains the queue for this long).
+GRACE = 0.005
+
+
+def _session_id() -> str:
+    return os.urandom(8).hex()
 
 
 @dataclass(frozen=True)
@@ -76,6 +90,9 @@ class Policy:
 
     version: int
     arrays: dict[str, np.ndarray]
+
+
+_EMPTY = wire.Body.of(None)
 
 
 class LearnerEndpoint:
@@ -103,22 +120,34 @@ class LearnerEndpoint:
         require_hello: bool = False,
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
         peer_timeout: float = 5.0,
+        check_batch: Callable[[Mapping[str, np.ndarray]], None] | None = None,
     ) -> None:
         self._key = wire.token_key(token)
         self._stream = stream
+        self.check_batch = check_batch
+        """Called with each transitions message's arrays before they are taken; a MessageError
+        from it rejects the message (e.g. rows whose shapes are not the hello's spaces)."""
         self.hello: dict[str, np.ndarray] | None = None if hello is None else dict(hello)
         """The robot stream's hello (its run's config), once received (or given on resume)."""
         self._require_hello = require_hello
         self._robot_total: int | None = None  # transitions in the robot's finished run
         self._max = max_message_bytes
         self._peer_timeout = peer_timeout
-        self._incarnation = os.urandom(8).hex()
+        self._incarnation = _session_id()  # also this learner's session id
+        self._n = 0  # the number of the last message sent (each session direction counts up)
+        self._robot: str | None = None  # the robot session taken from
+        self._robot_n = -1  # the number of its last message taken
+        self._robot_echo = 0  # the largest of our numbers it has echoed
+        self._retired: deque[str] = deque(maxlen=MAX_RETIRED)
+        self._peer_sessions: dict[bytes, str] = {}  # peer identity -> its robot session
+        self.replays = 0
+        """Messages refused as replayed or stale (outside the robot's current session)."""
         self._received = int(resume_from)
         self._persisted = int(resume_from)
         self._peers: dict[bytes, float] = {}  # peer identity -> last valid message (monotonic)
         self._peer_versions: dict[bytes, int] = {}  # policy version each peer reports holding
         self._policy: Policy | None = None
-        self._policy_frames: list = []  # the policy's message, encoded (and signed) once
+        self._policy_body: wire.Body | None = None  # the policy's arrays, laid out once
         self._policy_sent: dict[bytes, float] = {}
         self._rejections: dict[bytes, int] = {}
         self.duplicates = 0
@@ -127,22 +156,9 @@ class LearnerEndpoint:
         """Batches dropped because an earlier transition was missing (the robot goes back)."""
         self._context = zmq.Context.instance()
         self._socket = self._context.socket(zmq.ROUTER)
-        socket_options(self._socket, max_message_bytes)
+        socket_options(self._socket, max_message_bytes, self._key, server=True)
         self._socket.setsockopt(zmq.ROUTER_MANDATORY, 0)  # a vanished peer's replies are dropped
-        # ZeroMQ closes sockets in the background, so a port this process (or a killed learner)
-        # just released can take a moment to come free: retry "address in use" for a second.
-        deadline = time.monotonic() + 1.0
-        while True:
-            try:
-                self._socket.bind(address)
-                break
-            except zmq.ZMQError as e:
-                if e.errno == zmq.EADDRINUSE and time.monotonic() < deadline:
-                    time.sleep(0.02)
-                    continue
-                self._socket.close()
-                raise UserError(f"cannot listen on {address}: {e}") from None
-        self.address = self._socket.getsockopt_string(zmq.LAST_ENDPOINT)
+        self.address = bind(self._socket, address)
         """The bound address (with the real port when ``address`` asked for ``*``)."""
 
     @classmethod
@@ -181,62 +197,93 @@ class LearnerEndpoint:
             del self._peers[peer]  # (each reconnect is a new identity: forget old ones)
             self._peer_versions.pop(peer, None)
             self._policy_sent.pop(peer, None)
+            self._peer_sessions.pop(peer, None)
         return [p for p, t in self._peers.items() if now - t < self._peer_timeout]
 
     def poll(self, timeout: float = 0.0) -> list[TransitionBatch]:
         """Handle incoming messages for up to ``timeout`` seconds; return the new transitions.
 
-        Returns as soon as something was received (after draining what is already queued), and
-        after at most `MAX_MESSAGES_PER_POLL` messages, so a flood cannot stall the caller.
+        Returns as soon as something was received (after draining what is already queued), at
+        the deadline (a flood cannot hold it longer: each message costs at most a header's MAC
+        before it is refused) and after at most `MAX_MESSAGES_PER_POLL` messages.
         """
         batches: list[TransitionBatch] = []
         deadline = time.monotonic() + timeout
         for _ in range(MAX_MESSAGES_PER_POLL):
-            remaining = max(0.0, deadline - time.monotonic())
-            wait_ms = 0 if batches else int(remaining * 1000)
+            remaining = deadline - time.monotonic()
+            wait_ms = 0 if batches or remaining <= 0 else int(remaining * 1000) + 1
             if not self._socket.poll(wait_ms, zmq.POLLIN):
                 if batches or time.monotonic() >= deadline:
                     break
                 continue
-            frames = recv_frames(self._socket, MAX_FRAMES)
-            peer, body = (frames[0], frames[1:]) if frames else (b"", [])
+            peer, frame = recv_message(self._socket, routed=True)
             try:
-                if frames is None:
-                    raise MessageError(f"more than {MAX_FRAMES} frames")
-                message = wire.decode(self._key, body, self._max,
+                if frame is None:
+                    raise MessageError(NOT_ONE_FRAME)
+                message = wire.decode(self._key, frame, self._max,
                                       frozenset([HELLO, TRANSITIONS, PING]))
-                self._check_stream(message.meta.get("stream"))
-                if message.type == TRANSITIONS:
-                    batch = self._accept(message)
-                    if batch is not None:
-                        batches.append(batch)
-                elif message.type == HELLO and self.hello is None:
-                    self.hello = message.arrays  # (a repeat, after the ack was lost, is ignored)
-                if message.type != TRANSITIONS and message.meta.get("done") is True:
-                    self._robot_total = message.seq  # (its pings' seq: transitions sent)
+                stream = message.meta.get("stream")
+                if not isinstance(stream, str) or not stream:
+                    raise MessageError("message names no stream")
+                if self._stream is not None and stream != self._stream:
+                    raise MessageError(
+                        f"from robot stream {stream}, but this learner has {self._stream}")
+                if self._in_session(message):
+                    self._take(peer, message, batches)
+                else:  # a robot that does not know this learner yet: tell it who we are
+                    self._send(peer, message.session, message.n)
             except MessageError as e:
                 count_rejection(self._rejections, peer, e)
-                continue
-            self._peers[peer] = time.monotonic()
-            version = message.meta.get("policy_version", -1)
-            self._peer_versions[peer] = version if type(version) is int else -1
-            self._send(peer, ACK, self._received, meta=self._ack_meta())
-            self._offer_policy(peer)
+            if time.monotonic() >= deadline + GRACE:
+                break  # the deadline holds, flood or not (a poll(0) drains for GRACE at most)
         return batches
 
-    def _check_stream(self, stream: object) -> None:
-        if not isinstance(stream, str) or not stream:
-            raise MessageError("message names no stream")
+    def _in_session(self, message: wire.Message) -> bool:
+        """Whether ``message`` belongs to the robot's current session (or starts a newer one),
+        so it may be acted on. False for a message addressed to no learner or another
+        incarnation (it is answered, nothing more); a MessageError for a replay."""
+        if message.to != self._incarnation:
+            return False
+        session = message.session
+        if session == self._robot:
+            if message.n <= self._robot_n:
+                self.replays += 1
+                raise MessageError(f"replayed message {message.n} of robot session {session}")
+        elif not session or session in self._retired or message.echo < self._robot_echo:
+            self.replays += 1
+            raise MessageError(f"message of an ended robot session {session}")
+        return True
+
+    def _take(self, peer: bytes, message: wire.Message, batches: list[TransitionBatch]) -> None:
+        """Act on an in-session message: take its transitions, hello or done; answer it."""
+        if message.type == TRANSITIONS:
+            batch = self._accept(message)
+            if batch is not None:
+                batches.append(batch)
         if self._stream is None:
-            self._stream = stream
-        elif stream != self._stream:
-            raise MessageError(f"from robot stream {stream}, but this learner has {self._stream}")
+            self._stream = message.meta["stream"]
+        if self._robot is not None and message.session != self._robot:
+            self._retired.append(self._robot)  # a new robot session (a restarted robot side)
+        self._robot, self._robot_n = message.session, message.n
+        self._robot_echo = max(self._robot_echo, message.echo)
+        if message.type == HELLO and self.hello is None:
+            self.hello = message.arrays  # (a repeat, after the ack was lost, is ignored)
+        if message.type != TRANSITIONS and message.meta.get("done") is True:
+            self._robot_total = message.seq  # (its pings' seq: transitions sent)
+        self._peers[peer] = time.monotonic()
+        self._peer_sessions[peer] = message.session
+        version = message.meta.get("policy_version", -1)
+        self._peer_versions[peer] = version if type(version) is int else -1
+        self._send(peer, message.session, message.n)
+        self._offer_policy(peer)
 
     def _accept(self, message: wire.Message) -> TransitionBatch | None:
         arrays = message.arrays
         lengths = {a.shape[0] if a.ndim else -1 for a in arrays.values()}
         if not arrays or len(lengths) != 1 or not 0 < (n := lengths.pop()) <= MAX_BATCH:
             raise MessageError(f"a transitions message stacks 1..{MAX_BATCH} rows in every array")
+        if self.check_batch is not None:
+            self.check_batch(arrays)
         first = message.seq
         if self.hello is None and self._require_hello:
             return None  # the robot resends once its hello is acknowledged
@@ -257,14 +304,13 @@ class LearnerEndpoint:
             raise ValueError(f"persisted {count} outside 0..{self._received} received")
         self._persisted = max(self._persisted, int(count))
         for peer in self.peers():
-            self._send(peer, ACK, self._received, meta=self._ack_meta())
+            self._send(peer, self._peer_sessions[peer], self._robot_n)
 
     def publish_policy(self, version: int, arrays: Mapping[str, np.ndarray]) -> None:
         """Send policy weights to every live peer; also offered later to peers that lack them."""
         # A snapshot: the caller's arrays may share memory with a network that keeps training.
         self._policy = Policy(int(version), {k: np.array(v, copy=True) for k, v in arrays.items()})
-        self._policy_frames = wire.encode(self._key, POLICY, self._policy.version,
-                                          self._policy.arrays)
+        self._policy_body = wire.Body.of(self._policy.arrays)
         self._policy_sent.clear()
         for peer in self.peers():
             self._offer_policy(peer)
@@ -277,17 +323,32 @@ class LearnerEndpoint:
         if now - self._policy_sent.get(peer, -np.inf) < 0.5:
             return  # sent recently; the peer's next message will tell if it arrived
         self._policy_sent[peer] = now
-        with contextlib.suppress(zmq.Again):
-            self._socket.send_multipart([peer, *self._policy_frames], zmq.NOBLOCK)
+        self._send(peer, self._peer_sessions[peer], self._robot_n, POLICY)
 
     def _ack_meta(self) -> dict[str, int | str]:
         return {"persisted": self._persisted, "incarnation": self._incarnation,
                 "hello": self.hello is not None}
 
-    def _send(self, peer: bytes, type_: str, seq: int, arrays=None, meta=None) -> None:
-        frames = wire.encode(self._key, type_, seq, arrays, meta)
+    def reject_hello(self, reason: str) -> None:
+        """The hello taken is not usable (not a run config): forget it (and the stream it came
+        with, if nothing was received yet), count and log it, and wait for another."""
+        peer = next(iter(self._peer_sessions), b"")
+        count_rejection(self._rejections, peer, MessageError(f"bad hello: {reason}"))
+        self.hello = None
+        if self._received == 0:
+            self._stream = None
+
+    def _send(self, peer: bytes, session: str, echo: int, type_: str = ACK) -> None:
+        """An ack (or the policy) to ``peer``, in its robot ``session``."""
+        self._n += 1
+        if type_ == POLICY:
+            seq, body, meta = self._policy.version, self._policy_body, {}
+        else:
+            seq, body, meta = self._received, _EMPTY, self._ack_meta()
+        frame = wire.seal(self._key, type_, seq, body, meta, session=self._incarnation,
+                          to=session, n=self._n, echo=max(0, echo))
         with contextlib.suppress(zmq.Again):  # the peer is not reading; it will ask again
-            self._socket.send_multipart([peer, *frames], zmq.NOBLOCK)
+            self._socket.send_multipart([peer, frame], zmq.NOBLOCK)
 
     def close(self) -> None:
         self._socket.close()
@@ -330,7 +391,15 @@ class RobotEndpoint:
         hello: Mapping[str, np.ndarray] | None = None,
     ) -> None:
         self._key = wire.token_key(token)
-        self.stream = stream or os.urandom(8).hex()
+        self.stream = stream or _session_id()
+        self._session = _session_id()  # this process's session (a resumed stream gets a new one)
+        self._n = 0  # the number of the last message sent
+        self._learner: str | None = None  # the learner session (its incarnation) heard
+        self._learner_n = 0  # the number of its last message taken
+        self._echo = 0  # the largest of our numbers it has echoed
+        self._retired: deque[str] = deque(maxlen=MAX_RETIRED)
+        self.replays = 0
+        """Messages refused as replayed or stale (not of this session, or older)."""
         self._hello = None if hello is None else {k: np.array(v) for k, v in hello.items()}
         self._hello_acked = hello is None  # transitions wait until the learner holds it
         self._done = False
@@ -377,7 +446,7 @@ class RobotEndpoint:
 
     def _open(self) -> zmq.Socket:
         sock = self._context.socket(zmq.DEALER)
-        socket_options(sock, self._max)
+        socket_options(sock, self._max, self._key, server=False)
         sock.setsockopt(zmq.IMMEDIATE, 1)  # queue only on a live connection; else keep pending
         sock.setsockopt(zmq.SNDHWM, 2 * self._window // MAX_BATCH + 16)
         try:
@@ -489,11 +558,12 @@ class RobotEndpoint:
             if not self._socket.poll(wait_ms, zmq.POLLIN):
                 break
             wait_ms = 0
-            frames = recv_frames(self._socket, MAX_FRAMES)
+            _, frame = recv_message(self._socket, routed=False)
             try:
-                if frames is None:
-                    raise MessageError(f"more than {MAX_FRAMES} frames")
-                message = wire.decode(self._key, frames, self._max, frozenset([ACK, POLICY]))
+                if frame is None:
+                    raise MessageError(NOT_ONE_FRAME)
+                message = wire.decode(self._key, frame, self._max, frozenset([ACK, POLICY]))
+                self._check_session(message)
             except MessageError as e:
                 count_rejection(self._rejections, b"learner", e)
                 continue
@@ -510,6 +580,26 @@ class RobotEndpoint:
         if now - self._last_sent > self._heartbeat:
             self._heartbeat_now()
         return newer
+
+    def _check_session(self, message: wire.Message) -> None:
+        """Take ``message`` only if it is addressed to this session and newer than anything
+        taken, from the learner heard or from a newer one (which answers a newer message of
+        ours than any the old one did); a MessageError otherwise (a replay)."""
+        learner = message.session
+        if message.to != self._session:
+            self.replays += 1
+            raise MessageError("a message for another robot session")
+        if learner == self._learner:
+            if message.n <= self._learner_n:
+                self.replays += 1
+                raise MessageError(f"replayed message {message.n} of learner {learner}")
+        elif not learner or learner in self._retired or message.echo <= self._echo:
+            self.replays += 1
+            raise MessageError(f"stale message of learner {learner}")
+        elif self._learner is not None:
+            self._retired.append(self._learner)
+        self._learner, self._learner_n = learner, message.n
+        self._echo = max(self._echo, message.echo)
 
     def _heartbeat_now(self) -> None:
         """A ping, or the hello while the learner does not hold it."""
@@ -555,7 +645,7 @@ class RobotEndpoint:
 
     def _transmit(self) -> None:
         """Send pending transitions from the cursor, in batches, within the window."""
-        while (self._hello_acked and self._cursor < self._next_seq
+        while (self._learner is not None and self._hello_acked and self._cursor < self._next_seq
                and self._cursor - self._acked < self._window):
             start = self._cursor - self._pending_base
             stop = min(start + self._batch_rows, len(self._pending))
@@ -572,9 +662,11 @@ class RobotEndpoint:
         meta = {"policy_version": version, "stream": self.stream}
         if self._done:
             meta["done"] = True
-        frames = wire.encode(self._key, type_, seq, arrays, meta)
+        self._n += 1
+        frame = wire.encode(self._key, type_, seq, arrays, meta, session=self._session,
+                            to=self._learner or "", n=self._n, echo=self._learner_n)[0]
         try:
-            self._socket.send_multipart(frames, zmq.NOBLOCK)
+            self._socket.send(frame, zmq.NOBLOCK)
         except zmq.Again:
             return False  # no live connection or queue full: stays pending
         self._last_sent = time.monotonic()

@@ -11,7 +11,11 @@ directory. Each `reset` / `step` is one signed request and one reply on the wire
 `mintime.remote.wire` (types `call` and `reply`); observations travel as raw arrays (pixels as
 uint8), the info's scalars in the header.
 
-Requests carry a number. A request that gets no reply within `RESEND_AFTER` s is sent again
+Both ends bind every message to a session: the client first says ``hello`` (answered with the
+server's random session id), then each call names the server's session and the client's
+(its random client id), and the server takes a call only if its number is not below the last
+one of that client (a replayed old call is refused, never executed again) and not from a
+client replaced by a newer one. A request that gets no reply within `RESEND_AFTER` s is sent again
 with the same number, and the server answers a repeat from its cache instead of stepping
 twice, so a dropped link costs time but never a double step. After `CALL_TIMEOUT` s without an
 answer the client raises `TransportError` (one line on stderr, exit status 2; the last
@@ -28,6 +32,7 @@ import os
 import sys
 import time
 import traceback
+from collections import deque
 from typing import Any
 
 import numpy as np
@@ -36,15 +41,22 @@ import zmq
 from mintime.envs.base import GoalEnv
 from mintime.errors import UserError
 from mintime.remote import wire
-from mintime.remote.sockets import count_rejection, recv_frames, socket_options
+from mintime.remote.sockets import (
+    NOT_ONE_FRAME,
+    bind,
+    count_rejection,
+    recv_message,
+    socket_options,
+)
 from mintime.remote.spaces import from_json_bytes, json_bytes, space_from_dict, space_to_dict
 from mintime.remote.wire import CALL, REPLY, MessageError, TransportError, token_from
 from mintime.runtime import one_line, stop_signals
 
 RESEND_AFTER = 1.0
 CALL_TIMEOUT = 10.0
-_MAX_FRAMES = 64
-METHODS = ("make", "reset", "step", "close")
+METHODS = ("hello", "make", "reset", "step", "close")
+#: Clients remembered as replaced (their calls, replayed, are refused).
+MAX_RETIRED = 64
 
 
 def obs_arrays(obs: Any) -> dict[str, np.ndarray]:
@@ -79,19 +91,18 @@ class EnvServer:
         self._key = wire.token_key(token)
         self.quiet = quiet
         self.env: GoalEnv | None = None
+        self._session = os.urandom(8).hex()
         self._client: str | None = None
-        self._last: tuple[str, int, list[bytes]] | None = None  # (client, id, reply frames)
+        self._retired: deque[str] = deque(maxlen=MAX_RETIRED)
+        self._last: tuple[str, int, bytes] | None = None  # (client, number, reply frame)
         self._rejections: dict[bytes, int] = {}
         self.requests = 0
+        self.replays = 0
+        """Calls refused as replayed (an old number, or a replaced client's)."""
         self._stop: int | None = None
         self._socket = zmq.Context.instance().socket(zmq.ROUTER)
-        socket_options(self._socket, wire.DEFAULT_MAX_MESSAGE_BYTES)
-        try:
-            self._socket.bind(listen)
-        except zmq.ZMQError as e:
-            self._socket.close()
-            raise UserError(f"cannot listen on {listen}: {e}") from None
-        self.address = self._socket.getsockopt_string(zmq.LAST_ENDPOINT)
+        socket_options(self._socket, wire.DEFAULT_MAX_MESSAGE_BYTES, self._key, server=True)
+        self.address = bind(self._socket, listen)
 
     def serve(self) -> int:
         if not self.quiet:
@@ -100,23 +111,26 @@ class EnvServer:
             with stop_signals(self._on_signal):
                 while self._stop is None:
                     if self._socket.poll(100, zmq.POLLIN):
-                        self._handle(recv_frames(self._socket, _MAX_FRAMES))
+                        self._handle(*recv_message(self._socket, routed=True))
         finally:
             if self.env is not None:
                 self.env.close()
             self._socket.close()
         return 0
 
-    def _handle(self, frames: list[bytes] | None) -> None:
-        peer, body = (frames[0], frames[1:]) if frames else (b"", [])
+    def _handle(self, peer: bytes, frame: bytes | None) -> None:
         try:
-            if frames is None:
-                raise MessageError("too many frames")
-            message = wire.decode(self._key, body, wire.DEFAULT_MAX_MESSAGE_BYTES,
+            if frame is None:
+                raise MessageError(NOT_ONE_FRAME)
+            message = wire.decode(self._key, frame, wire.DEFAULT_MAX_MESSAGE_BYTES,
                                   frozenset([CALL]))
             client, method = message.meta.get("client"), message.meta.get("method")
-            if not isinstance(client, str) or method not in METHODS:
+            if not isinstance(client, str) or not client or method not in METHODS:
                 raise MessageError(f"a call names a client and one of {', '.join(METHODS)}")
+            if method == "hello":  # (changes nothing: tells the client this server's session)
+                self._reply(peer, self._seal(client, message.seq, {}, {}))
+                return
+            self._check_session(client, method, message)
         except MessageError as e:
             count_rejection(self._rejections, peer, e)
             return
@@ -130,10 +144,30 @@ class EnvServer:
         except Exception as error:  # the env failed: tell the client, keep serving
             traceback.print_exc(file=sys.stderr)
             arrays, meta = {}, {"error": one_line(error, with_type=True)[:2000]}
-        frames = wire.encode(self._key, REPLY, message.seq, arrays, meta)
-        self._last = (client, message.seq, frames)
+        frame = self._seal(client, message.seq, arrays, meta)
+        self._last = (client, message.seq, frame)
         self.requests += 1
-        self._reply(peer, frames)
+        self._reply(peer, frame)
+
+    def _check_session(self, client: str, method: str, message: wire.Message) -> None:
+        """A MessageError unless the call is of this server's session and new (or the resend
+        of the last one): a replayed call is refused, never executed twice."""
+        if message.to != self._session:
+            raise MessageError("a call for another env-server session (say hello first)")
+        if client in self._retired:
+            self.replays += 1
+            raise MessageError(f"a call of replaced client {client}")
+        last = self._last[1] if self._last is not None and self._last[0] == client else 0
+        if message.seq < last:
+            self.replays += 1
+            raise MessageError(f"replayed call {message.seq} of client {client} (now {last})")
+        if method == "make" and self._client not in (None, client):
+            self._retired.append(self._client)  # a new client takes over the env
+
+    def _seal(self, client: str, seq: int, arrays: dict[str, np.ndarray],
+              meta: dict[str, Any]) -> bytes:
+        return wire.encode(self._key, REPLY, seq, arrays, meta, session=self._session,
+                           to=client, n=seq, echo=seq)[0]
 
     def _call(self, client: str, method: str, message: wire.Message
               ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
@@ -162,15 +196,19 @@ class EnvServer:
             obs, info = self.env.reset(seed=seed, options=options)
             return obs_arrays(obs), info_meta(info)
         if method == "step":
-            obs, _, _, _, info = self.env.step(message.arrays["action"])
+            action = message.arrays.get("action")
+            space = self.env.action_space
+            if action is None or action.shape != space.shape or action.dtype.kind != "f":
+                raise MessageError(f"a step needs a float action of shape {space.shape}")
+            obs, _, _, _, info = self.env.step(action)
             return obs_arrays(obs), info_meta(info)
         self.env.close()
         self.env = None
         return {}, {}
 
-    def _reply(self, peer: bytes, frames: list[bytes]) -> None:
+    def _reply(self, peer: bytes, frame: bytes) -> None:
         with contextlib.suppress(zmq.Again):
-            self._socket.send_multipart([peer, *frames], zmq.NOBLOCK)
+            self._socket.send_multipart([peer, frame], zmq.NOBLOCK)
 
     def _on_signal(self, signum: int) -> None:
         self._stop = signum
@@ -184,7 +222,8 @@ class RemoteGoalEnv(GoalEnv):
         self._key = wire.token_key(token)
         self._address = address
         self._call_timeout = call_timeout
-        self._client = os.urandom(8).hex()
+        self._client = os.urandom(8).hex()  # also this client's session id
+        self._server = ""  # the server's session, from its answer to hello
         self._seq = 0
         self._socket: zmq.Socket | None = None
         self._open()
@@ -192,6 +231,7 @@ class RemoteGoalEnv(GoalEnv):
         self.needs_reset = False
         self.calls = 0
         self.resends = 0
+        self._server = self._call("hello").session
         reply = self._call("make", {"request": json_bytes(
             {"env": env_id, "options": env_options, "seed": seed})})
         spaces = from_json_bytes(reply.arrays["spaces"])
@@ -202,7 +242,7 @@ class RemoteGoalEnv(GoalEnv):
         if self._socket is not None:
             self._socket.close()
         self._socket = zmq.Context.instance().socket(zmq.DEALER)
-        socket_options(self._socket, wire.DEFAULT_MAX_MESSAGE_BYTES)
+        socket_options(self._socket, wire.DEFAULT_MAX_MESSAGE_BYTES, self._key, server=False)
         try:
             self._socket.connect(self._address)
         except zmq.ZMQError as e:
@@ -212,7 +252,8 @@ class RemoteGoalEnv(GoalEnv):
               **meta: Any) -> wire.Message:
         self._seq += 1
         frames = wire.encode(self._key, CALL, self._seq, arrays,
-                             {"client": self._client, "method": method, **meta})
+                             {"client": self._client, "method": method, **meta},
+                             session=self._client, to=self._server, n=self._seq)
         deadline = time.monotonic() + self._call_timeout
         while time.monotonic() < deadline:
             self._socket.send_multipart(frames)
@@ -225,8 +266,9 @@ class RemoteGoalEnv(GoalEnv):
                                         wire.DEFAULT_MAX_MESSAGE_BYTES, frozenset([REPLY]))
                 except MessageError:
                     continue
-                if reply.seq != self._seq:
-                    continue  # the answer to an earlier, resent request
+                if reply.seq != self._seq or reply.to != self._client or (
+                        self._server and reply.session != self._server):
+                    continue  # the answer to an earlier, resent request (or a replay)
                 self.calls += 1
                 if "error" in reply.meta:
                     raise UserError(f"env server at {self._address}: {reply.meta['error']}")

@@ -10,7 +10,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
@@ -47,6 +47,30 @@ def transition_rows(arrays: Mapping[str, np.ndarray]) -> list[tuple[Any, ...]]:
                  part("next_obs", i), bool(arrays["terminated"][i])) for i in range(n)]
     except (KeyError, IndexError, TypeError) as error:
         raise MessageError(f"not a batch of transitions ({error})") from None
+
+
+def transition_checker(observation_space: Any, action_space: Any
+                       ) -> Callable[[Mapping[str, np.ndarray]], None]:
+    """A check of a received batch against the task's spaces (the hello's): the names and each
+    row's shape of `transition_arrays`; it raises a MessageError for anything else."""
+    def parts(prefix: str, space: Any) -> dict[str, tuple[int, ...]]:
+        if hasattr(space, "spaces"):
+            return {f"{prefix}.{k}": tuple(s.shape) for k, s in space.spaces.items()}
+        return {prefix: tuple(space.shape)}
+
+    expected = {**parts("obs", observation_space), **parts("next_obs", observation_space),
+                "action": tuple(action_space.shape), "reward": (), "terminated": ()}
+
+    def check(arrays: Mapping[str, np.ndarray]) -> None:
+        if set(arrays) != set(expected):
+            raise MessageError(f"a batch of {sorted(arrays)}, the hello's task has "
+                               f"{sorted(expected)}")
+        for name, shape in expected.items():
+            if arrays[name].shape[1:] != shape or arrays[name].dtype.kind not in "biuf":
+                raise MessageError(f"{name} rows of shape {arrays[name].shape[1:]} "
+                                   f"({arrays[name].dtype}), the hello's task has {shape}")
+
+    return check
 
 
 def acting_modules(agent: Any) -> dict[str, torch.nn.Module]:

@@ -8,12 +8,16 @@ replay buffers read is kept: a `Box`'s shape, dtype and bounds, a `Dict`'s named
 from __future__ import annotations
 
 import json
+import math
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
 from mintime.remote.wire import MessageError
+
+#: The most numbers one space may have (a 9 x 84 x 84 image has 63,504).
+MAX_ELEMENTS = 10_000_000
 
 
 def space_to_dict(space: gym.Space) -> dict[str, Any]:
@@ -32,6 +36,8 @@ def space_from_dict(data: Any) -> gym.Space:
             return gym.spaces.Dict({str(k): space_from_dict(v) for k, v in data["dict"].items()})
         box = data["box"]
         shape = tuple(int(n) for n in box["shape"])
+        if len(shape) > 8 or not all(n > 0 for n in shape) or math.prod(shape) > MAX_ELEMENTS:
+            raise ValueError(f"shape {shape}")
         dtype = np.dtype(box["dtype"])
         if dtype.kind not in "biuf":
             raise ValueError(f"dtype {dtype}")
