@@ -731,3 +731,263 @@ def test_newest_policy_wins_and_outlives_the_learner() -> None:
     assert robot.learner_alive()
     robot.close()
     learner.close()
+
+
+# --- attacks on a real learner process (issue 14) ----------------------------------------------
+
+
+def vm_kib(pid: int, field: str) -> int:
+    """A process's VmRSS or VmHWM (peak), in KiB, from /proc."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1])
+    raise AssertionError(f"no {field} for process {pid}")
+
+
+def start_learner_process(address: str, run_dir: Path) -> subprocess.Popen:
+    """tests/remote_learner.py in a child process, with this test's mintime; once listening."""
+    import mintime
+
+    script = Path(__file__).with_name("remote_learner.py")
+    env = {**os.environ, "PYTHONPATH": str(Path(mintime.__file__).parents[1])}
+    proc = subprocess.Popen([sys.executable, str(script), address, TOKEN, str(run_dir),
+                             "1000000", "64"], env=env)
+    wait_for(lambda: (run_dir / "listening").exists() or proc.poll() is not None, 30)
+    assert proc.poll() is None
+    return proc
+
+
+def zmtp_multipart(port: int, sizes: list[int]) -> str:
+    """Speak ZeroMQ's own protocol (ZMTP 3, no security) by hand and send one multipart message
+    of frames of ``sizes`` bytes, as a peer without the token can: "sent" or "refused"."""
+    chunk = memoryview(bytes(1 << 20))
+    greeting = b"\xff" + bytes(8) + b"\x7f\x03\x00" + b"NULL".ljust(20, b"\0") + bytes(32)
+    body = b"\x05READY" + b"\x0bSocket-Type" + (6).to_bytes(4, "big") + b"DEALER"
+    try:
+        with socket.create_connection(("127.0.0.1", port)) as s:
+            s.sendall(greeting + b"\x04" + bytes([len(body)]) + body)
+            for i, size in enumerate(sizes):
+                s.sendall(bytes([0x02 | (i < len(sizes) - 1)]) + size.to_bytes(8, "big"))
+                while size:
+                    n = min(size, len(chunk))
+                    s.sendall(chunk[:n])
+                    size -= n
+    except OSError:
+        return "refused"
+    return "sent"
+
+
+def stream(robot: RobotEndpoint, first: int, n: int, lost: list[bool]) -> None:
+    """Send ``n`` transitions and wait until the learner has them, noting any learner loss."""
+    for seq in range(first, first + n):
+        robot.send(transition(seq))
+    deadline = time.monotonic() + 60
+    while robot.transitions_acknowledged < first + n:
+        assert time.monotonic() < deadline, "the learner stopped acknowledging"
+        robot.poll(0.005)
+        lost[0] = lost[0] or robot.learner_lost()
+
+
+def test_a_peer_without_the_token_cannot_make_the_learner_allocate_its_messages(
+    tmp_path: Path,
+) -> None:
+    """ZeroMQ assembles a whole multipart message before anyone reads it: 30 frames of 20 MiB
+    (each under the 64 MiB cap) and 400 frames of 1 MiB, from a peer without the token. The
+    learner's memory stays within 200 MiB of its baseline and it keeps serving the robot."""
+    port = free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    learner = start_learner_process(address, tmp_path)
+    robot = RobotEndpoint.connect(address, TOKEN, learner_timeout=30)
+    lost = [False]
+    try:
+        stream(robot, 0, 50, lost)
+        baseline = vm_kib(learner.pid, "VmRSS")
+        results = [zmtp_multipart(port, [20 << 20] * 30), zmtp_multipart(port, [1 << 20] * 400)]
+        stream(robot, 50, 50, lost)  # (after the attack's bytes: it is still served)
+        peak = vm_kib(learner.pid, "VmHWM")
+        assert (peak - baseline) < 200 * 1024, (results, baseline, peak)
+        assert robot.transitions_acknowledged == 100 and not lost[0]
+    finally:
+        robot.close()
+        learner.kill()
+        learner.wait()
+
+
+N_FORGED = 30  # (the issue used 150; each costs the connection's decryption)
+
+
+def test_a_flood_of_forged_large_messages_does_not_lose_the_learner(tmp_path: Path) -> None:
+    """150 messages of 8 MiB with a random MAC from a peer holding the token's connection keys
+    (the connection admits it), while a robot streams: each is refused on its small header, the
+    learner's polls keep their deadlines and the robot never counts the learner as lost."""
+    address = f"tcp://127.0.0.1:{free_port()}"
+    learner = start_learner_process(address, tmp_path)
+    robot = RobotEndpoint.connect(address, TOKEN, learner_timeout=1.0)
+    flooder = keyed_socket(address)
+    lost = [False]
+    try:
+        stream(robot, 0, 20, lost)
+        # Forged as this protocol's one frame, and as the older one's [mac, header, body].
+        body = os.urandom(8 << 20)
+        forged = [[os.urandom(32) + (100).to_bytes(4, "little") + body],
+                  [os.urandom(32), msgpack.packb({"v": 1}), body]]
+        tracker = [flooder.send_multipart(forged[i % 2], copy=False, track=True)
+                   for i in range(N_FORGED)][-1]
+        seq = 20
+        while not tracker.done:  # the robot streams while the flood goes out
+            stream(robot, seq, 5, lost)
+            seq += 5
+        stream(robot, seq, 50, lost)
+        assert not lost[0] and robot.learner_alive()
+        assert robot.transitions_acknowledged == seq + 50
+    finally:
+        flooder.close()
+        robot.close()
+        learner.kill()
+        learner.wait()
+
+
+class Recorder:
+    """A TCP relay on loopback that records each connection's bytes, both ways: what someone on
+    the path between the two ends can capture (and later replay)."""
+
+    def __init__(self, upstream_port: int) -> None:
+        self.upstream_port = upstream_port
+        self.listener = socket.create_server(("127.0.0.1", 0))
+        self.port = self.listener.getsockname()[1]
+        self.down: list[bytearray] = []  # per connection: server -> client
+        self.up: list[bytearray] = []  # per connection: client -> server
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self) -> None:
+        while True:
+            try:
+                client, _ = self.listener.accept()
+            except OSError:
+                return
+            upstream = socket.create_connection(("127.0.0.1", self.upstream_port))
+            self.down.append(bytearray())
+            self.up.append(bytearray())
+            for source, sink, log in ((client, upstream, self.up[-1]),
+                                      (upstream, client, self.down[-1])):
+                threading.Thread(target=self._copy, args=(source, sink, log), daemon=True).start()
+
+    @staticmethod
+    def _copy(source: socket.socket, sink: socket.socket, log: bytearray) -> None:
+        try:
+            while data := source.recv(65536):
+                log += data
+                sink.sendall(data)
+        except OSError:
+            pass
+        finally:
+            source.close()
+            sink.close()
+
+    def close(self) -> None:
+        self.listener.close()
+
+
+class Replayer:
+    """A fake server on loopback that answers every connection with recorded bytes."""
+
+    def __init__(self, recorded: bytes, port: int = 0) -> None:
+        self.recorded = recorded
+        self.listener = socket.create_server(("127.0.0.1", port))
+        self.port = self.listener.getsockname()[1]
+        self.refused = 0  # connections the victim closed after hearing the recording
+        self.peers: list[socket.socket] = []
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self) -> None:
+        while True:
+            try:
+                peer, _ = self.listener.accept()
+            except OSError:
+                return
+            self.peers.append(peer)
+            threading.Thread(target=self._play, args=(peer,), daemon=True).start()
+
+    def _play(self, peer: socket.socket) -> None:
+        with contextlib.suppress(OSError), peer:
+            # ZeroMQ's handshake in step with the victim's: the greeting and first command
+            # (ZMTP: 64 bytes, then flags, size, body), then its own, then all the rest.
+            head = 64 + 2 + self.recorded[65]
+            peer.sendall(self.recorded[:head])
+            heard = b""
+            while len(heard) < 66 or len(heard) < 66 + heard[65]:
+                if not (data := peer.recv(65536)):
+                    break
+                heard += data
+            peer.sendall(self.recorded[head:])
+            while peer.recv(65536):  # (what the victim says is ignored)
+                pass
+            self.refused += 1
+
+    def close(self) -> None:
+        for s in [self.listener, *self.peers]:  # (shutdown wakes a thread blocked on it)
+            with contextlib.suppress(OSError):
+                s.shutdown(socket.SHUT_RDWR)
+            s.close()
+
+
+def record_a_session(n: int) -> bytes:
+    """What the learner sent a robot in an earlier run, captured on the path: acks up to ``n``
+    transitions persisted, and a policy of version 10000."""
+    learner = LearnerEndpoint.bind(LOOPBACK, TOKEN)
+    recorder = Recorder(int(learner.address.rsplit(":", 1)[1]))
+    robot = RobotEndpoint.connect(f"tcp://127.0.0.1:{recorder.port}", TOKEN)
+    try:
+        for seq in range(n):
+            robot.send(transition(seq))
+        pump(learner, robot, lambda: robot.transitions_acknowledged == n
+             and robot.learner_alive(), [])
+        learner.ack_persisted(n)
+        learner.publish_policy(10_000, {"w": np.full(3, 10_000.0, np.float32)})
+        pump(learner, robot, lambda: robot.transitions_persisted == n
+             and robot.latest_policy() is not None, [])
+    finally:
+        robot.close()
+        learner.close()
+        recorder.close()
+    return bytes(recorder.down[0])
+
+
+def test_a_replayed_old_ack_does_not_stop_a_robot(tmp_path: Path) -> None:
+    """A robot resumed past 50 persisted transitions hears the recorded acks of an earlier run
+    (the learner "holds 0..50"): it must not take them for a learner restarted without
+    --resume (which stops it)."""
+    recorded = record_a_session(50)
+    replayer = Replayer(recorded)
+    robot = RobotEndpoint.connect(f"tcp://127.0.0.1:{replayer.port}", TOKEN, first_seq=100,
+                                  learner_timeout=60)
+    try:
+        wait_for(lambda: robot.poll(0.01) is None and replayer.refused >= 1, 30)
+        assert robot.transitions_acknowledged == 100 and robot.latest_policy() is None
+        assert not robot.learner_alive()  # nothing it heard counted as the learner
+    finally:
+        robot.close()
+        replayer.close()
+
+
+def test_a_replayed_policy_of_an_earlier_run_does_not_pin_the_robot(tmp_path: Path) -> None:
+    """The recorded policy version 10000 of an earlier run, replayed to a new run's robot
+    before its learner is up: the new learner's version 5 is taken all the same."""
+    recorded = record_a_session(0)
+    port = free_port()
+    replayer = Replayer(recorded, port)
+    robot = RobotEndpoint.connect(f"tcp://127.0.0.1:{port}", TOKEN)
+    try:
+        wait_for(lambda: robot.poll(0.01) is None and (
+            replayer.refused >= 1 or robot.latest_policy() is not None), 30)
+        replayer.close()
+        learner = LearnerEndpoint.bind(f"tcp://127.0.0.1:{port}", TOKEN)
+        learner.publish_policy(5, {"w": np.full(3, 5.0, np.float32)})
+        pump(learner, robot, lambda: robot.latest_policy() is not None
+             and robot.latest_policy().version >= 5, [])
+        assert robot.latest_policy().version == 5
+        assert robot.latest_policy().arrays["w"].tolist() == [5.0] * 3
+        learner.close()
+    finally:
+        robot.close()
+        replayer.close()

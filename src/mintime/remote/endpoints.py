@@ -65,6 +65,9 @@ MAX_BATCH = 256
 MAX_MESSAGES_PER_POLL = 1000
 #: Sessions remembered as ended (their messages, replayed, are refused).
 MAX_RETIRED = 64
+#: Seconds of learner silence after which the robot reopens its socket: ZeroMQ reconnects by
+#: itself, except after a failed handshake (bytes that were not a learner's, e.g. a replay).
+REOPEN_AFTER = 2.0
 #: Seconds a poll may run past its deadline (a poll(0) drains the queue for this long).
 GRACE = 0.005
 
@@ -445,6 +448,7 @@ class RobotEndpoint:
         return cls(address, token, **kwargs)
 
     def _open(self) -> zmq.Socket:
+        self._opened = time.monotonic()
         sock = self._context.socket(zmq.DEALER)
         socket_options(sock, self._max, self._key, server=False)
         sock.setsockopt(zmq.IMMEDIATE, 1)  # queue only on a live connection; else keep pending
@@ -573,6 +577,8 @@ class RobotEndpoint:
             elif self._policy is None or message.seq > self._policy.version:
                 self._policy = newer = Policy(message.seq, message.arrays)
         now = time.monotonic()
+        if now - max(self._last_heard, self._opened) > REOPEN_AFTER:
+            self.reconnect()
         if self._cursor > self._acked and now - self._last_progress > self._resend_after:
             self._cursor = self._acked  # go back: something after `acked` did not arrive
             self._last_progress = now

@@ -118,7 +118,7 @@ class EnvServer:
             self._socket.close()
         return 0
 
-    def _handle(self, peer: bytes, frame: bytes | None) -> None:
+    def _handle(self, peer: bytes, frame: memoryview | None) -> None:
         try:
             if frame is None:
                 raise MessageError(NOT_ONE_FRAME)

@@ -77,13 +77,13 @@ def bind(sock: zmq.Socket, address: str) -> str:
             raise UserError(f"cannot listen on {address}: {e}") from None
 
 
-def recv_message(sock: zmq.Socket, routed: bool) -> tuple[bytes, bytes | None]:
+def recv_message(sock: zmq.Socket, routed: bool) -> tuple[bytes, memoryview | None]:
     """One message (``routed``: after its ROUTER identity): (peer, its frame), or (peer, None),
     after discarding it, if it is not exactly one frame (no valid message is)."""
     peer = sock.recv() if routed else b"learner"
     if routed and not sock.getsockopt(zmq.RCVMORE):
         return peer, None
-    frame = sock.recv()
+    frame = sock.recv(copy=False).buffer  # (not copied: a large frame is read in place)
     if not sock.getsockopt(zmq.RCVMORE):
         return peer, frame
     while sock.getsockopt(zmq.RCVMORE):
