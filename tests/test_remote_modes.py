@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import json
 import signal
+import socket
 import threading
 from pathlib import Path
 
@@ -33,6 +34,7 @@ from tests.helpers import (
     TOKEN,
     finish,
     free_port,
+    one_line_error,
     read_rows,
     spawn,
     wait_for,
@@ -142,6 +144,13 @@ def _rogue(address: str, stop: threading.Event, sent: list[int]) -> None:
         sock.close()
 
 
+def running(process) -> bool:
+    """True while ``process`` runs; else an AssertionError with its exit status and stderr."""
+    if process.poll() is not None:
+        raise AssertionError(f"exit {process.returncode}: {process.stderr.read()}")
+    return True
+
+
 def robot_updates(run_dir: Path) -> int:
     """The policy version the robot side acted with at its last metrics row (0 before one)."""
     try:
@@ -162,8 +171,8 @@ def test_bad_token_and_malformed_messages_are_rejected_without_disturbing_traini
     thread = threading.Thread(target=_rogue, args=(address, stop, sent))
     thread.start()
     try:
-        wait_for(lambda: robot_updates(robot_dir) > 0 and sent[0] >= 40, timeout=300,
-                 what="a policy back at the robot through the noise", process=run)
+        wait_for(lambda: running(serve) and robot_updates(robot_dir) > 0 and sent[0] >= 40,
+                 timeout=300, what="a policy back at the robot through the noise", process=run)
         run.send_signal(signal.SIGTERM)
         assert finish(run)[0] == 0
         step = newest_checkpoint(robot_dir)["counters"]["step"]
@@ -356,3 +365,199 @@ def test_a_diverging_learner_exits_1_naming_the_step_and_keeps_its_checkpoint(tm
     kept = {p.name for p in (learner_dir / "checkpoints").glob("step_*.pt")}
     assert good and set(good) <= kept
     assert not (learner_dir / "summary.json").exists()
+
+
+# --- attacks and bad input (issue 14) ------------------------------------------------------
+
+
+def replay_to(port: int, recorded: bytes) -> str:
+    """Replay a client's recorded bytes to a server as a new connection, in step with its
+    handshake (ZMTP: the greeting and first command, then the rest): "refused" if the server
+    closes the connection, else "answered" once it has said as much as it said the first time."""
+    with socket.create_connection(("127.0.0.1", port)) as s:
+        head = 64 + 2 + recorded[65]
+        s.sendall(recorded[:head])
+        heard = b""
+        while len(heard) < 66 or len(heard) < 66 + heard[65]:
+            if not (data := s.recv(65536)):
+                return "refused"
+            heard += data
+        s.sendall(recorded[head:])
+        while data := s.recv(65536):
+            heard += data
+            if len(heard) >= len(recorded) // 2:
+                return "answered"
+    return "refused"
+
+
+def test_a_replayed_env_server_session_is_not_executed_again():
+    """A client's calls (make, reset, steps) captured on the path and replayed to the env
+    server while another client runs: nothing is executed again, the running client's env is
+    untouched (a replayed make would have taken the env over)."""
+    from mintime.remote.env_server import RemoteGoalEnv
+    from tests.test_transport import Recorder
+
+    port = free_port()
+    server = spawn("env-server", "--listen", f"tcp://127.0.0.1:{port}", "--token", TOKEN,
+                   "--quiet")
+    try:
+        wait_for(lambda: replay_probe(port), what="the env server to listen", process=server)
+        recorder = Recorder(port)
+        first = RemoteGoalEnv(f"tcp://127.0.0.1:{recorder.port}", TOKEN, "dot-reacher-easy",
+                              {}, 0)
+        first.reset()
+        for _ in range(3):
+            first.step(np.ones(2))
+        recorded = bytes(recorder.up[0])
+        second = RemoteGoalEnv(f"tcp://127.0.0.1:{port}", TOKEN, "dot-reacher-easy", {}, 1)
+        second.reset()
+        second.step(np.zeros(2))
+        assert replay_to(port, recorded) == "refused"
+        obs = second.step(np.zeros(2))[0]  # the second client still has its env
+        assert obs.shape == (4,)
+        second.close()
+        recorder.close()
+    finally:
+        server.send_signal(signal.SIGTERM)
+        assert finish(server)[0] == 0
+
+
+def signed_frame(header: dict, body: bytes = b"") -> bytes:
+    """One signed message with any header (what a buggy peer holding the token sends)."""
+    import hashlib
+
+    import msgpack
+
+    header = {"sid": "", "to": "", "n": 1, "echo": 0, "meta": {}, "arrays": [],
+              **header, "v": 2, "body": [len(body), hashlib.sha256(body).digest()]}
+    packed = msgpack.packb(header, use_bin_type=True)
+    length = len(packed).to_bytes(4, "little")
+    return wire._mac(wire.token_key(TOKEN), [length, packed]) + length + packed + body
+
+
+def test_signed_malformed_messages_are_rejected_and_the_learner_keeps_serving(tmp_path):
+    """A peer with the token sends a hello, then a shape [0, 2**64-1], a batch whose obs is 5
+    wide (the hello's task has 4) and a hello that is no run config: each is rejected and
+    counted; then a real robot side streams its run and the learner ends it normally."""
+    import mintime
+    from mintime.config import TrainConfig
+    from mintime.remote import RobotEndpoint
+    from mintime.remote.payloads import robot_hello, transition_arrays
+    from tests.test_transport import HandPeer
+
+    address = f"tcp://127.0.0.1:{free_port()}"
+    learner_dir = tmp_path / "learner"
+    serve = spawn("learner", "--listen", address, "--token", TOKEN, "--run-dir",
+                  str(learner_dir), "--checkpoint-every", "50", "--quiet")
+    config = TrainConfig(env="dot-reacher-easy", sac=SACConfig(hidden=(16, 16)), warmup=100,
+                         batch_size=32, threads=1)
+    env = mintime.make("dot-reacher-easy", time_limit=20)
+    hello = robot_hello(config, env.observation_space, env.action_space)
+    rng = np.random.default_rng(0)
+
+    def row(width: int) -> dict[str, np.ndarray]:
+        obs, next_obs = rng.standard_normal((2, width)).astype(np.float32)
+        return transition_arrays(obs, rng.uniform(-1, 1, 2), -1.0, next_obs, False)
+
+    peer = HandPeer(address, stream="robot")
+    try:
+        def answer(frames_of) -> wire.Message:
+            while True:  # (resent until answered: the learner may still be starting)
+                peer.sock.send_multipart(frames_of())
+                if peer.sock.poll(500):
+                    return peer.recv()
+                assert serve.poll() is None, serve.stderr.read()
+
+        answer(lambda: peer.frames("ping", 0))  # its session with the learner
+        wait_for(lambda: answer(lambda: peer.frames("hello", 0, hello)).meta["hello"] is True,
+                 process=serve)
+        bomb = signed_frame({"type": "transitions", "seq": 0, "sid": peer.session,
+                             "to": peer.learner, "n": 10_000, "meta": {"stream": "robot"},
+                             "arrays": [["obs", "<f4", [0, 2**64 - 1]]]})
+        peer.sock.send_multipart([bomb])
+        wide = {k: v[None] for k, v in row(5).items()}
+        peer.sock.send_multipart(peer.frames("transitions", 0, wide))
+        robot = RobotEndpoint.connect(address, TOKEN, stream="robot", hello=hello)
+        for _ in range(150):
+            robot.send(row(4))
+            robot.poll(0)
+        robot.finish()
+        assert robot.flush(120, persisted=True)
+        robot.close()
+        status, err = finish(serve)
+    finally:
+        peer.close()
+        env.close()
+        if serve.poll() is None:
+            serve.kill()
+    assert status == 0, err
+    held = read_json(learner_dir / "learner.json")
+    assert held["transitions_received"] == 150 and held["rejected"] >= 2
+
+
+def test_signed_malformed_calls_are_rejected_and_the_env_server_keeps_serving():
+    """A step with a wrong action shape gets an error reply, a shape [0, 2**64-1] no reply;
+    the server (a real `mintime env-server`) goes on stepping its client's env."""
+    port = free_port()
+    server = spawn("env-server", "--listen", f"tcp://127.0.0.1:{port}", "--token", TOKEN,
+                   "--quiet")
+    try:
+        client = HandClient(f"tcp://127.0.0.1:{port}")
+        assert client.call(client.frames(0, "hello"), timeout_ms=60_000) is not None
+        assert "error" not in client.call(client.frames(1, "make",
+                                                        {"request": make_request()})).meta
+        client.call(client.frames(2, "reset"))
+        wrong = client.call(client.frames(3, "step", {"action": np.ones(3, np.float32)}))
+        assert "action of shape (2,)" in wrong.meta["error"]
+        bomb = signed_frame({"type": "call", "seq": 4, "sid": "c", "to": client.server,
+                             "meta": {"client": "c", "method": "step"},
+                             "arrays": [["action", "<f4", [0, 2**64 - 1]]]})
+        assert client.call([bomb], timeout_ms=1000) is None  # refused, unanswered
+        good = client.call(client.frames(5, "step", {"action": np.ones(2, np.float32)}))
+        assert "error" not in good.meta and good.arrays["obs"].shape == (4,)
+        assert server.poll() is None
+        client.sock.close()
+    finally:
+        server.send_signal(signal.SIGTERM)
+        status, err = finish(server)
+    assert status == 0, err
+
+
+@pytest.mark.parametrize("command", ["learner", "env-server", "train"])
+@pytest.mark.parametrize("how", ["flag", "environment"])
+def test_a_weak_token_is_refused_with_one_line(command, how, tmp_path, capsys, monkeypatch):
+    from mintime.cli import main
+
+    args = {"learner": ["learner", "--listen", "tcp://127.0.0.1:0", "--run-dir",
+                        str(tmp_path / "l")],
+            "env-server": ["env-server", "--listen", "tcp://127.0.0.1:0"],
+            "train": ["train", *FAST, "--mode", "remote-local", "--remote",
+                      "tcp://127.0.0.1:9"]}[command]
+    for i, weak in enumerate((" ", "only-15-chars..")):
+        if command == "train":
+            args = [*args, "--run-dir", str(tmp_path / f"r{i}")]
+        if how == "flag":
+            status = main([*args, "--token", weak])
+        else:
+            monkeypatch.setenv("MINTIME_TOKEN", weak)
+            status = main(args)
+        assert status == 2
+        err = one_line_error(capsys)
+        assert "16 non-whitespace characters" in err and "secrets.token_urlsafe" in err
+
+
+def test_listening_on_every_interface_warns():
+    port = free_port()
+    server = spawn("env-server", "--listen", f"tcp://0.0.0.0:{port}", "--token", TOKEN)
+    wait_for(lambda: replay_probe(port), what="the env server to listen", process=server)
+    server.send_signal(signal.SIGTERM)
+    status, err = finish(server)
+    assert status == 0, err
+    warnings = [line for line in err.splitlines() if line.startswith("warning:")]
+    assert len(warnings) == 1 and "every network interface" in warnings[0]
+
+
+def replay_probe(port: int) -> bool:
+    """Whether something listens on the port."""
+    with socket.socket() as s:
+        return s.connect_ex(("127.0.0.1", port)) == 0

@@ -25,8 +25,11 @@ from mintime.remote.wire import MessageError
 
 log = logging.getLogger("mintime.remote")
 
-#: Messages a socket queues per peer before ZeroMQ stops reading that peer's connection.
-RCVHWM = 64
+#: Messages a socket queues per peer before ZeroMQ stops reading that peer's connection: its
+#: default. (A lower one is reached easily, and libzmq 4.3.5 aborts with "Assertion failed:
+#: !_io_error (stream_engine_base.cpp:310)" when a peer whose input is paused at the mark
+#: disconnects: seen with a mark of 64 and four misbehaving peers.)
+RCVHWM = 1000
 
 
 def _key_pair(key: bytes, role: bytes) -> tuple[bytes, bytes]:
