@@ -483,6 +483,9 @@ def test_signed_malformed_messages_are_rejected_and_the_learner_keeps_serving(tm
             robot.poll(0)
         robot.finish()
         assert robot.flush(120, persisted=True)
+        robot.finish()  # (in case its first "done" went out before the learner knew it)
+        wait_for(lambda: robot.poll(0.01) is None and serve.poll() is not None,
+                 what="the learner to end the run")
         robot.close()
         status, err = finish(serve)
     finally:
