@@ -56,6 +56,7 @@ from mintime.remote.wire import (
     POLICY,
     TRANSITIONS,
     MessageError,
+    StaleMessage,
     TransportError,
 )
 
@@ -251,7 +252,7 @@ class LearnerEndpoint:
         if session == self._robot:
             if message.n <= self._robot_n:
                 self.replays += 1
-                raise MessageError(f"replayed message {message.n} of robot session {session}")
+                raise StaleMessage(f"replayed message {message.n} of robot session {session}")
         elif not session or session in self._retired or message.echo < self._robot_echo:
             self.replays += 1
             raise MessageError(f"message of an ended robot session {session}")
@@ -598,7 +599,7 @@ class RobotEndpoint:
         if learner == self._learner:
             if message.n <= self._learner_n:
                 self.replays += 1
-                raise MessageError(f"replayed message {message.n} of learner {learner}")
+                raise StaleMessage(f"replayed message {message.n} of learner {learner}")
         elif not learner or learner in self._retired or message.echo <= self._echo:
             self.replays += 1
             raise MessageError(f"stale message of learner {learner}")

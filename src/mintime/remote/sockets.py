@@ -21,7 +21,7 @@ import zmq
 from zmq.utils import z85
 
 from mintime.errors import UserError
-from mintime.remote.wire import MessageError
+from mintime.remote.wire import MessageError, StaleMessage
 
 log = logging.getLogger("mintime.remote")
 
@@ -104,5 +104,5 @@ def count_rejection(counts: dict[bytes, int], peer: bytes, error: MessageError) 
         counts.clear()  # many distinct bad peers: forget old ones rather than grow without bound
     n = counts.get(peer, 0) + 1
     counts[peer] = n
-    if n == 10 ** (len(str(n)) - 1):
+    if n == 10 ** (len(str(n)) - 1) and not isinstance(error, StaleMessage):
         log.warning("rejected message %d from peer %s: %s", n, peer.hex() or "?", error)

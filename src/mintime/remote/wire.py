@@ -86,6 +86,11 @@ class OversizedMessage(MessageError):
     """A message (or its header) larger than the configured maximum."""
 
 
+class StaleMessage(MessageError):
+    """A message of the current session older than one already taken: a replay, or a late one
+    from a socket since reopened (counted, not logged)."""
+
+
 class AuthenticationError(MessageError):
     """A message without a valid signature: the peer lacks the token, or the bytes changed."""
 
