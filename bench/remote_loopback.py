@@ -16,7 +16,7 @@ import numpy as np
 
 from mintime.remote import LearnerEndpoint, RobotEndpoint
 
-TOKEN = "bench-token"
+TOKEN = "bench-token-0123456789"
 
 
 def proprio(seq: int) -> dict[str, np.ndarray]:  # reacher: 6-d obs, 2-d action

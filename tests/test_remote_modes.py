@@ -23,7 +23,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 import zmq
 
 from mintime.agents.configs import SACConfig
@@ -75,7 +74,9 @@ def persisted(run_dir: Path) -> int:
 def newest_checkpoint(run_dir: Path) -> dict:
     path = max((run_dir / "checkpoints").glob("step_*.pt"),
                key=lambda p: int(p.stem.split("_")[1]))
-    return torch.load(path, map_location="cpu", weights_only=False)
+    from mintime.rundir import load_state
+
+    return load_state(path)
 
 
 def test_learner_killed_and_resumed_loses_and_repeats_nothing(tmp_path):

@@ -193,7 +193,7 @@ def test_a_safety_stop_checkpoints_exits_4_and_the_run_resumes(tmp_path, capsys)
 def test_a_robot_task_learns_in_async_and_remote_local_modes(tmp_path):
     """The paper's robots learn asynchronously (ReLoD): the learner process takes pixel
     transitions and sends the encoder and actor back; remote-local over loopback likewise."""
-    from tests.helpers import finish, free_port, spawn
+    from tests.helpers import TOKEN, finish, free_port, spawn
 
     task = ["--env", "ur5-visual-reacher", "--env-kwargs", "realtime:False", "image_size:48,64",
             "--steps", "160", *SMALL]
@@ -204,9 +204,9 @@ def test_a_robot_task_learns_in_async_and_remote_local_modes(tmp_path):
     assert summary["updates"] > 0 and summary["transitions_received"] == summary["env_steps"]
 
     address = f"tcp://127.0.0.1:{free_port()}"
-    learner = spawn("learner", "--listen", address, "--token", "t", "--run-dir",
+    learner = spawn("learner", "--listen", address, "--token", TOKEN, "--run-dir",
                     str(tmp_path / "learner"), "--quiet")
-    robot = spawn("train", *task, "--mode", "remote-local", "--remote", address, "--token", "t",
+    robot = spawn("train", *task, "--mode", "remote-local", "--remote", address, "--token", TOKEN,
                   "--run-dir", str(tmp_path / "robot"))
     status, err = finish(robot)
     assert status == 0, err
