@@ -30,6 +30,7 @@ from mintime.config import (
     write_markdown,
 )
 from mintime.errors import UserError
+from tests.helpers import one_line_error
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -195,3 +196,57 @@ def test_the_generator_runs_as_a_module():
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == markdown()
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--batch-size", "5000", "--buffer-size", "1000"],
+     "batch_size 5000 is larger than buffer_size 1000"),
+    (["--warmup", "100", "--batch-size", "256"], "warmup 100 is smaller than batch_size 256"),
+])
+def test_a_schedule_with_no_update_is_refused(tmp_path, capsys, flags, message):
+    """A batch larger than the buffer (or than the warm-up) trained with 0 updates and exit 0."""
+    run = tmp_path / "run"
+    assert main(["train", "--env", "dot-reacher-easy", "--steps", "300", "--quiet",
+                 "--run-dir", str(run), *flags]) == 2
+    assert message in one_line_error(capsys)
+    assert not run.exists()
+
+
+def test_a_sweep_with_no_update_is_refused_before_any_run(tmp_path, capsys):
+    spec = tmp_path / "sweep.yaml"
+    spec.write_text("base: {env: dot-reacher-easy, steps: 300, batch_size: 64, buffer_size: 32}\n"
+                    "grid: {seed: [0, 1]}\n")
+    assert main(["sweep", str(spec), "--out", str(tmp_path / "out")]) == 2
+    assert "batch_size 64 is larger than buffer_size 32" in one_line_error(capsys)
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("flag", ["--lr", "--actor-lr", "--init-temperature", "--gamma",
+                                  "--tau", "--dt", "--max-updates-per-step", "--hits-threshold",
+                                  "--target-entropy", "--betas"])
+@pytest.mark.parametrize("value", ["1e400", "inf", "-inf", "nan"])
+def test_every_float_flag_refuses_inf_and_nan(tmp_path, capsys, flag, value):
+    run = tmp_path / "run"
+    given = f"0.9,{value}" if flag == "--betas" else value
+    assert main(["train", "--env", "dot-reacher-easy", "--steps", "300", "--quiet",
+                 "--run-dir", str(run), f"{flag}={given}"]) == 2  # (= : "-inf" is no flag)
+    assert "must be a finite number" in one_line_error(capsys)
+    assert not run.exists()
+
+
+def test_every_float_field_refuses_inf_and_nan_from_a_file_and_the_api(tmp_path):
+    floats = [s for s in config_fields()
+              if s.hint in (float, float | None) and s.option.flag]
+    assert {"actor_lr", "init_temperature", "dt", "gamma"} <= {s.name for s in floats}
+    for spec in floats:
+        for text in (".inf", "-.inf", ".nan"):
+            path = tmp_path / "config.yaml"
+            path.write_text(f"{spec.name}: {text}\n")
+            with pytest.raises(UserError, match=f"{spec.name} must be a finite number"):
+                load_config(path)
+    with pytest.raises(UserError, match="dt must be a finite number"):
+        TrainConfig(dt=float("inf"))
+    with pytest.raises(UserError, match="hits_threshold must be a finite number"):
+        TrainConfig(hits_threshold=float("nan"))
+    with pytest.raises(UserError, match="steps must be an integer"):  # no OverflowError
+        TrainConfig.from_dict({"steps": float("inf")})

@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
+import math
 import re
 import types
 import typing
@@ -221,8 +222,9 @@ class TrainConfig:
             if self.episode_length is None:
                 self.episode_length = defaults.get("episode_length", 1000)
         for spec in config_fields():
-            if not spec.in_sac:
-                check_option(spec.name, spec.option, getattr(self, spec.name))
+            check_option(spec.name, spec.option,
+                         getattr(self.sac if spec.in_sac else self, spec.name))
+        check_schedule(self.batch_size, self.buffer_size, self.warmup)
         if isinstance(self.time_limit, str) and self.time_limit != "auto":
             raise UserError(f"time_limit must be a positive integer or auto, got "
                             f"{self.time_limit!r}")
@@ -339,7 +341,8 @@ RECORD_FIELDS = tuple(spec.name for spec in config_fields() if not spec.option.f
 
 
 def check_option(name: str, declared: Option, value: Any) -> None:
-    """A UserError if `value` is not one of the field's choices or breaks its bound."""
+    """A UserError if `value` is not finite, not one of the field's choices or breaks its
+    bound."""
     if value is None:
         return
     if declared.choices and not _is_choice(value, declared.choices):
@@ -348,6 +351,21 @@ def check_option(name: str, declared: Option, value: Any) -> None:
         raise UserError(f"{name} must be positive, got {value}")
     if declared.bound == "non-negative" and not value >= 0:
         raise UserError(f"{name} must be non-negative, got {value}")
+    for item in value if isinstance(value, tuple) else (value,):
+        if isinstance(item, float) and not math.isfinite(item):
+            raise UserError(f"{name} must be a finite number, got {item}")
+
+
+def check_schedule(batch_size: int, buffer_size: int, warmup: int) -> None:
+    """A UserError unless every mini-batch fits the buffer and the warm-up fills one (else
+    the run would train with fewer updates than it says, or none)."""
+    if batch_size > buffer_size:
+        raise UserError(f"batch_size {batch_size} is larger than buffer_size {buffer_size}: "
+                        f"no mini-batch could be drawn (no update would happen)")
+    if warmup < batch_size:
+        raise UserError(f"warmup {warmup} is smaller than batch_size {batch_size}: the "
+                        f"first update needs a full batch; use a warm-up of at least "
+                        f"{batch_size} steps")
 
 
 def _is_choice(value: Any, choices: tuple[str, ...]) -> bool:

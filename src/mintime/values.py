@@ -109,14 +109,22 @@ def coerce(name: str, hint: Any, value: Any, source: str) -> Any:
         if not isinstance(value, bool):
             raise bad
         return value
-    if hint is int:
-        if isinstance(value, bool) or not isinstance(value, int | float) or value != int(value):
+    if hint is int:  # (inf and NaN are no integer: int() of them would raise)
+        if (isinstance(value, bool) or not isinstance(value, int | float)
+                or (isinstance(value, float) and not math.isfinite(value))
+                or value != int(value)):
             raise bad
         return int(value)
-    if hint is float:
+    if hint is float:  # finite: an inf or NaN step size or temperature only diverges
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise bad
-        return float(value)
+        try:
+            result = float(value)  # an int too large for a float: OverflowError
+        except OverflowError:
+            raise bad from None
+        if not math.isfinite(result):
+            raise bad
+        return result
     if hint is str:
         if not isinstance(value, str):
             raise bad
@@ -139,5 +147,5 @@ def describe(hint: Any) -> str:
     if origin is tuple:
         plural = {int: "integers", float: "numbers", str: "strings"}.get(args[0], str(args[0]))
         return f"a comma-separated list of {plural}"
-    return {int: "an integer", float: "a number", str: "a string", bool: "true or false",
+    return {int: "an integer", float: "a finite number", str: "a string", bool: "true or false",
             dict: "a mapping"}.get(hint, str(hint))
