@@ -139,3 +139,49 @@ def test_train_sets_torch_threads_where_the_command_starts(monkeypatch, tmp_path
     assert main(["train", "--env", "dot-reacher-easy", "--threads", "3",
                  "--run-dir", str(tmp_path / "r")]) == 0
     assert calls == [3]
+
+
+def argument_error(capsys, argv: list[str]) -> list[str]:
+    """What `main(argv)` wrote to stderr for a command line argparse refuses (exit 2)."""
+    with pytest.raises(SystemExit) as done:
+        main(argv)
+    assert done.value.code == 2
+    captured = capsys.readouterr()
+    assert captured.out == ""
+    return captured.err.strip().splitlines()
+
+
+@pytest.mark.parametrize("argv, command, message", [
+    (["train", "--lr"], "train", "argument --lr: expected one argument"),
+    (["train", "--stpes", "10"], "train", "unrecognized arguments: --stpes 10"),
+    (["evaluate"], "evaluate", "the following arguments are required: run_dir"),
+    (["evaluate", "run", "--formulation", "x"], "evaluate", "argument --formulation: invalid"),
+    (["reproduce", "timeouts"], "reproduce", "the following arguments are required: --out"),
+    (["bogus"], "", "argument COMMAND: invalid choice: 'bogus'"),
+])
+def test_an_argument_error_is_one_line_and_where_to_look(capsys, argv, command, message):
+    """Not the whole usage text (7 to 23 lines): the error, then the --help to read."""
+    prog = " ".join(["mintime", command]).strip()
+    error, hint = argument_error(capsys, argv)
+    assert error.startswith(f"{prog}: error: {message}"), error
+    assert hint == f"see `{prog} --help`"
+
+
+def test_every_command_reports_an_unknown_flag_and_a_missing_argument_in_two_lines(capsys):
+    _, commands = mintime.cli.parsers()
+    assert {"envs", "train", "hits", "evaluate", "plot", "sweep", "reproduce", "learner",
+            "env-server"} <= set(commands)
+    required = []
+    for name, parser in commands.items():
+        hint = f"see `mintime {name} --help`"
+        lines = argument_error(capsys, [name, "--no-such-flag"])
+        assert lines[0].startswith(f"mintime {name}: error: ") and lines[1:] == [hint], lines
+        try:  # parsing only: a command with no required argument would run
+            parser.parse_args([])
+        except SystemExit as done:
+            assert done.code == 2
+            lines = capsys.readouterr().err.strip().splitlines()
+            assert lines == [f"mintime {name}: error: {lines[0].split(': error: ')[1]}", hint]
+            assert "required" in lines[0]
+            required.append(name)
+    assert {"evaluate", "plot", "sweep", "reproduce", "learner", "env-server"} <= set(required)

@@ -2,6 +2,8 @@
 
 Every sub-command lives in `_commands()`. How a command ends (`main`, the one place):
 
+- a command line argparse refuses (unknown flag, missing argument): one line and a second
+  naming the `--help` to read (`Parser`), exit status 2;
 - a `UserError` (unknown env, bad number, corrupt file), a `TransportError` (a peer refused or
   lost) or a missing / unreadable path the user named: one line on stderr, exit status 2;
 - `TrainingDiverged`: one line naming the step, exit status 1;
@@ -19,6 +21,7 @@ import json
 import os
 import sys
 import time
+import typing
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -198,20 +201,35 @@ def _commands() -> list[Command]:
     return commands
 
 
+class Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose errors are one line, plus one line saying where to look (not
+    the whole usage text); each sub-command's parser is one too (argparse's parser_class)."""
+
+    def error(self, message: str) -> typing.NoReturn:
+        lines = message.strip().splitlines() or ["invalid arguments"]
+        self.exit(2, f"{self.prog}: error: {lines[0]}\nsee `{self.prog} --help`\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    return parsers()[0]
+
+
+def parsers() -> tuple[argparse.ArgumentParser, dict[str, argparse.ArgumentParser]]:
+    """`mintime`'s parser and each sub-command's, by name."""
+    parser = Parser(
         prog="mintime",
         description="Goal-reaching RL with minimum-time task specifications: -1 reward per "
         "step, the episode ends at the goal, the time limit is a solution parameter.",
     )
     parser.add_argument("--version", action="version", version=f"mintime {mintime.__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    commands = {}
     for title, add_arguments, handler in _commands():
         name, help_text = title.split(": ", 1)
-        command = sub.add_parser(name, help=help_text, description=help_text)
+        command = commands[name] = sub.add_parser(name, help=help_text, description=help_text)
         add_arguments(command)
         command.set_defaults(handler=handler)
-    return parser
+    return parser, commands
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -219,8 +237,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     # Headless MuJoCo rendering (EGL), set before any command imports dm_control; a caller's
     # own choice (osmesa, glfw) stands.
     os.environ.setdefault("MUJOCO_GL", "egl")
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    parser, commands = parsers()
+    args, unknown = parser.parse_known_args(argv)
+    if unknown:  # named by the sub-command that was given them, with its --help
+        commands.get(args.command, parser).error(f"unrecognized arguments: {' '.join(unknown)}")
     if args.command is None:
         parser.print_help()
         return 0
