@@ -370,7 +370,9 @@ def _foreign(sweep: Path) -> None:
 
 
 def _header_only(sweep: Path) -> None:
-    (sweep / "runs" / "mt-s1" / "episodes.csv").write_text(EPISODE_HEADER + "\n")
+    """No run has finished a task episode (one such run alone is left out: see below)."""
+    for run in ("mt-s0", "mt-s1", "guiding-s0"):
+        (sweep / "runs" / run / "episodes.csv").write_text(EPISODE_HEADER + "\n")
 
 
 def _bad_config(sweep: Path) -> None:
@@ -400,6 +402,31 @@ def test_cli_bad_input_is_one_line_and_exit_2(sweep, tmp_path, capsys, args, dam
     assert len(err.strip().splitlines()) == 1 and err.startswith("mintime plot: error:")
     assert message in err
     assert not out_dir.exists()
+
+
+@pytest.mark.parametrize("y", ["return", "steps_to_goal"])
+def test_a_run_without_episodes_yet_is_left_out_and_named(sweep, tmp_path, capsys, y):
+    """One run of a sweep has finished no task episode (common for minimum-time early in
+    training): the others are plotted and stderr names the run left out, in one line."""
+    young = sweep / "runs" / "mt-s1"
+    (young / "episodes.csv").write_text(EPISODE_HEADER + "\n")
+    deeper = make_run(sweep / "later" / "mt-s2", None, formulation="min-time", seed=2)
+    (deeper / "episodes.csv").write_text(EPISODE_HEADER + "\n")
+    if y == "steps_to_goal":  # the others' episodes reached the goal; mt-s1's none
+        for run in ("mt-s0", "guiding-s0"):
+            path = sweep / "runs" / run / "episodes.csv"
+            path.write_text(path.read_text().replace(",0.5,,\n", ",0.5,7,3\n"))
+        (young / "episodes.csv").write_text(f"{EPISODE_HEADER}\n10,10,1,-50,50,2,0.5,,\n")
+    out = tmp_path / "fig.png"
+    assert main(["plot", str(sweep), "--y", y, "--out", str(out)]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"mintime plot: left out 2 runs with no {y} value yet: {deeper}, {young}"]
+    assert_png(out)
+    rows = read_plot_csv(out.with_suffix(".csv"))
+    assert {r["group"]: r["n"] for r in rows} == {"guiding": "1", "min-time": "1"}
+    left_out: list[Path] = []
+    plots.curves([sweep], y, "seed", tmp_path / "seed.png", left_out=left_out)
+    assert left_out == [deeper, young]  # (find_runs' order: sorted by path)
 
 
 @pytest.mark.parametrize("where, message", [

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from collections.abc import Callable
+from pathlib import Path
 
 from mintime.errors import UserError
 from mintime.plots.curve import curves
@@ -36,9 +38,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def command(args: argparse.Namespace) -> int:
     """`mintime plot`: draw one figure and write its CSV."""
+    left_out: list[Path] = []
     kinds: dict[str, Callable[[], list[dict]]] = {
         "curve": lambda: curves(args.dirs, args.y or "return", args.group or "formulation",
-                                out, args.title),
+                                out, args.title, left_out=left_out),
         "evaluation": lambda: evaluation_bars(args.dirs, args.group or "formulation", out,
                                               args.title),
         "hits": lambda: hits_histogram(find_hits_csvs(args.dirs), out, args.title),
@@ -53,6 +56,10 @@ def command(args: argparse.Namespace) -> int:
         raise UserError("--kind hits groups by env; --group does not apply")
     out = check_out(args.out)
     rows = kinds[args.kind]()
+    if left_out:  # one line on stderr: the figure is drawn without them
+        print(f"mintime plot: left out {len(left_out)} run{'s' * (len(left_out) != 1)} with "
+              f"no {args.y or 'return'} value yet: {', '.join(map(str, left_out))}",
+              file=sys.stderr)
     groups = len({row["group"] for row in rows})
     print(f"wrote {out} and {out.with_suffix('.csv')} ({groups} group{'s' * (groups != 1)}, "
           f"{len(rows)} rows)")

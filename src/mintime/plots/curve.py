@@ -21,6 +21,7 @@ from mintime.plots.series import (
     GRID_POINTS,
     Y_LABELS,
     Y_VALUES,
+    NoValues,
     common_grid,
     resample,
     rolling_mean,
@@ -49,25 +50,34 @@ def learning_curve(episodes_csv: Path, out_png: Path, title: str, window: int = 
 
 
 def curves(run_dirs: Sequence[Path], y: str, group: str, out_png: Path,
-           title: str | None = None, points: int = GRID_POINTS) -> list[dict]:
+           title: str | None = None, points: int = GRID_POINTS,
+           left_out: list[Path] | None = None) -> list[dict]:
     """The `--kind curve` figure: `y` against step, the mean across the runs of each group on
     the group's common grid, with a 95% bootstrap CI band; writes `out_png` and its CSV.
 
-    `run_dirs` may also hold folders of runs (see `find_runs`). Returns the CSV's rows: one per
-    group and grid point, {"group", "x" (the step, int), "n" (runs), "mean", "ci_low",
-    "ci_high"} (the bounds None with one run).
+    `run_dirs` may also hold folders of runs (see `find_runs`). A run with no value of `y` yet
+    (no finished task episode: `NoValues`) is left out of its group and appended to
+    `left_out` where given; UserError if no run has one. Returns the CSV's rows: one per group
+    and grid point, {"group", "x" (the step, int), "n" (runs), "mean", "ci_low", "ci_high"}
+    (the bounds None with one run).
     """
     from mintime.stats import bootstrap_ci
 
     if y not in Y_VALUES:
         raise UserError(f"unknown --y {y!r}; valid: {', '.join(Y_VALUES)}")
     out_png = check_out(out_png)
-    runs = find_runs(run_dirs)
+    found = find_runs(run_dirs)
+    series_of, empty = runs_with_values(found, y)
+    if not series_of:
+        raise UserError(f"no run has a {y} value yet ({next(iter(empty.values()))})")
+    if left_out is not None:
+        left_out.extend(empty)
+    runs = list(series_of)
     groups = group_runs(runs, group)
     rows: list[dict] = []
     drawn = []
     for label, members in groups.items():
-        series = [run_series(run, y) for run in members]
+        series = [series_of[run] for run in members]
         try:
             grid = common_grid(series, points)
         except UserError as error:
@@ -90,8 +100,22 @@ def curves(run_dirs: Sequence[Path], y: str, group: str, out_png: Path,
     ax.legend(title=group_field(group), loc="best", fontsize="small")
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    write_outputs(out_png, fig, rows, _inputs(runs, y))
+    write_outputs(out_png, fig, rows, _inputs(found, y))
     return rows
+
+
+def runs_with_values(runs: Sequence[Path], y: str) -> tuple[dict[Path, tuple],
+                                                        dict[Path, NoValues]]:
+    """Each run's series of `y` (`run_series`) where it has one, and why each other run has
+    none yet (`NoValues`: no finished task episode, no evaluation of that formulation)."""
+    series: dict[Path, tuple] = {}
+    empty: dict[Path, NoValues] = {}
+    for run in runs:
+        try:
+            series[run] = run_series(run, y)
+        except NoValues as error:
+            empty[run] = error
+    return series, empty
 
 
 def _y_label(y: str) -> str:

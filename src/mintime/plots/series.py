@@ -43,12 +43,18 @@ Y_LABELS = {
 }
 
 
+class NoValues(UserError):
+    """A run that has no value of `--y` yet (e.g. no finished task episode, common for
+    minimum-time early in training): left out of a curve, not an error of the input."""
+
+
 def run_series(run_dir: Path, y: str) -> tuple[np.ndarray, np.ndarray]:
     """(steps, values) of one run for `--y y`, in step order, cells without a value dropped.
 
     `y` in `EPISODE_Y`: that column of `episodes.csv` (e.g. `steps_to_goal` is empty for an
     episode that never reached the goal: such episodes have no value and are left out).
-    `y` in `EVAL_Y`: `return_mean` of `eval.csv`'s rows of that formulation.
+    `y` in `EVAL_Y`: `return_mean` of `eval.csv`'s rows of that formulation. A run without
+    any value raises `NoValues` (a UserError); a missing or corrupt file, UserError.
     """
     run_dir = Path(run_dir)
     if y in EVAL_Y:
@@ -70,7 +76,7 @@ def run_series(run_dir: Path, y: str) -> tuple[np.ndarray, np.ndarray]:
         raise UserError(f"{path}: a row without a step (a corrupt file?)")
     keep = ~np.isnan(values)
     if not keep.any():
-        raise UserError(f"{path}: no {what} with a {column} value")
+        raise NoValues(f"{path}: no {what} with a {column} value")
     order = np.argsort(steps[keep], kind="stable")
     return steps[keep][order], values[keep][order]
 
