@@ -144,18 +144,42 @@ def test_sigterm_checkpoints_the_learner_and_the_run_resumes(tmp_path):
     assert summary["transitions_received"] == summary["env_steps"]
 
 
+#: The updates the synchronous learning test makes in its 12000-step budget (about 3,850:
+#: 0.5 per env step after the warm-up), which the async test waits for.
+SYNC_UPDATES = 3800
+#: Resumes of 4000 steps each the async test may need on a busy machine (the wait's bound).
+MAX_RESUMES = 30
+
+
 def test_async_sac_learns_minimum_time_dot_reacher(tmp_path):
-    """Async SAC at 250 Hz (dt 4 ms) improves clearly over the initial policy: the same
-    budget and threshold as the synchronous learning test (about 35 s)."""
+    """Async SAC at 250 Hz (dt 4 ms) improves clearly over the initial policy once its learner
+    has made the synchronous learning test's updates (its threshold; about 35 s when idle).
+
+    How many updates the learner fits into a step budget depends on the machine, not on the
+    code: it runs niced beside the actor's real-time loop, and with other processes on the
+    cores it made 730 to 3,500 updates in 12000 steps; below about 3,000 the policy had not
+    learned yet, which read as "the actor never took up the learner's weights" (it did: the
+    policy reads equal the updates). So the run is resumed, 4000 steps at a time, until the
+    learner has made them: the test waits for the event it needs instead of a speed."""
     run = tmp_path / "learn"
     assert main(["train", "--env", "dot-reacher-easy", "--time-limit", "50", "--hidden",
                  "64,64", "--steps", "12000", "--threads", "1", "--learner-threads", "1",
                  "--quiet", "--seed", "0", "--mode", "async", "--realtime", "--dt", "0.004",
                  "--run-dir", str(run)]) == 0
+    first = summary = json.loads((run / "summary.json").read_text())
+    assert first["updates"] > 0
+    # The actor acts with the learner's weights: a read for (nearly) every update published.
+    assert first["policy_reads"] > 0.5 * first["updates"], first
+    for _ in range(MAX_RESUMES):
+        if summary["updates"] >= SYNC_UPDATES:
+            break
+        assert main(["train", "--resume", str(run), "--steps", str(summary["step"] + 4000),
+                     "--quiet"]) == 0
+        summary = json.loads((run / "summary.json").read_text())
+    assert summary["updates"] >= SYNC_UPDATES, summary
     initial = initial_policy_returns(steps=12000, time_limit=50, reset_penalty=20, seed=1)
     learned = [float(r["return"]) for r in read_rows(run / "episodes.csv")][-20:]
-    summary = json.loads((run / "summary.json").read_text())
     assert summary["updates"] > 1000
-    assert summary["policy_reads"] > 100, summary  # the actor acts with the learner's weights
+    assert first["policy_reads"] > 100, first  # the actor acts with the learner's weights
     assert np.mean(learned) > 0.25 * np.mean(initial), (np.mean(learned), np.mean(initial),
                                                         summary)
