@@ -132,7 +132,9 @@ def test_sigterm_checkpoints_the_learner_and_the_run_resumes(tmp_path):
         (run / "episodes.csv").is_file() and len(read_rows(run / "episodes.csv")) > 30))
     assert process.poll() is None
     process.send_signal(signal.SIGTERM)
-    assert process.wait(timeout=60) == 0
+    # The checkpoint waits for the learner's state, which comes after every transition queued
+    # before it: on a busy machine that backlog takes a while (the learner's own bound: 300 s).
+    assert process.wait(timeout=360) == 0
     assert "checkpoint saved" in process.stderr.read()
     state = rundir.RunDir(run).load_checkpoint()
     assert state["learner"]["received"] == state["counters"]["env_steps"]
