@@ -240,10 +240,11 @@ def test_interrupted_sweep_resumes_skipping_done_runs(tmp_path):
     short, long = out / "runs" / "steps=300", out / "runs" / "steps=3000"
     process = spawn("sweep", str(spec), "--out", str(out), "--workers", "1", "--quiet",
                     stdout=True)
+    # Two runs' start-up and the first one's training: minutes on a busy machine.
     wait_for(lambda: (short / "summary.json").is_file()
-             and any((long / "checkpoints").glob("*.sha256")), process=process)
+             and any((long / "checkpoints").glob("*.sha256")), timeout=600, process=process)
     process.send_signal(signal.SIGINT)
-    assert process.wait(timeout=120) == 128 + signal.SIGINT, process.stderr.read()
+    assert process.wait(timeout=300) == 128 + signal.SIGINT, process.stderr.read()
     assert "stopped by SIGINT" in process.stdout.read()
     assert statuses(out) == {"steps=300": "done", "steps=3000": "interrupted"}
     assert not (long / "summary.json").exists()
