@@ -149,8 +149,9 @@ def test_sigterm_checkpoints_the_learner_and_the_run_resumes(tmp_path):
 #: The updates the synchronous learning test makes in its 12000-step budget (about 3,850:
 #: 0.5 per env step after the warm-up), which the async test waits for.
 SYNC_UPDATES = 3800
-#: Resumes of 4000 steps each the async test may need on a busy machine (the wait's bound).
-MAX_RESUMES = 30
+#: Resumes the async test may need on a busy machine (the wait's bound), each sized for the
+#: missing updates at the rate the learner kept so far, 4000 to 100000 steps.
+MAX_RESUMES = 10
 
 
 def test_async_sac_learns_minimum_time_dot_reacher(tmp_path):
@@ -161,8 +162,11 @@ def test_async_sac_learns_minimum_time_dot_reacher(tmp_path):
     code: it runs niced beside the actor's real-time loop, and with other processes on the
     cores it made 730 to 3,500 updates in 12000 steps; below about 3,000 the policy had not
     learned yet, which read as "the actor never took up the learner's weights" (it did: the
-    policy reads equal the updates). So the run is resumed, 4000 steps at a time, until the
-    learner has made them: the test waits for the event it needs instead of a speed."""
+    policy reads equal the updates). So the run is resumed, for as many steps as the missing
+    updates need at the rate so far, until the learner has made them: the test waits for the
+    event it needs instead of assuming a speed."""
+    import math
+
     run = tmp_path / "learn"
     assert main(["train", "--env", "dot-reacher-easy", "--time-limit", "50", "--hidden",
                  "64,64", "--steps", "12000", "--threads", "1", "--learner-threads", "1",
@@ -175,7 +179,10 @@ def test_async_sac_learns_minimum_time_dot_reacher(tmp_path):
     for _ in range(MAX_RESUMES):
         if summary["updates"] >= SYNC_UPDATES:
             break
-        assert main(["train", "--resume", str(run), "--steps", str(summary["step"] + 4000),
+        rate = max(summary["updates"] / summary["step"], 1e-3)  # updates per step so far
+        more = min(max(math.ceil(1.2 * (SYNC_UPDATES - summary["updates"]) / rate), 4000),
+                   100_000)
+        assert main(["train", "--resume", str(run), "--steps", str(summary["step"] + more),
                      "--quiet"]) == 0
         summary = json.loads((run / "summary.json").read_text())
     assert summary["updates"] >= SYNC_UPDATES, summary
