@@ -125,6 +125,8 @@ def learner_main(config_dict: dict[str, Any], spaces: dict[str, Any], init: dict
     diverged = False
     first_update: float | None = None
     while True:
+        if os.getppid() != parent:  # the actor is gone (killed): no one reads these updates
+            return
         allowed = learner.updates if diverged else learner.updates_allowed()
         try:  # wait for data only when no update is allowed
             message = (transitions.get(timeout=0.1) if learner.updates >= allowed
@@ -160,8 +162,6 @@ def learner_main(config_dict: dict[str, Any], spaces: dict[str, Any], init: dict
             now = time.perf_counter()
             stats[_BUSY] += now - start
             stats[_ACTIVE] = now - first_update
-        elif os.getppid() != parent:  # the actor is gone
-            return
 
 
 class LearnerProcess:
