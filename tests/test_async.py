@@ -132,7 +132,9 @@ def test_sigterm_checkpoints_the_learner_and_the_run_resumes(tmp_path):
         (run / "episodes.csv").is_file() and len(read_rows(run / "episodes.csv")) > 30))
     assert process.poll() is None
     process.send_signal(signal.SIGTERM)
-    assert process.wait(timeout=60) == 0
+    # The checkpoint waits for the learner's state, which comes after every transition queued
+    # before it: on a busy machine that backlog takes a while (the learner's own bound: 300 s).
+    assert process.wait(timeout=360) == 0
     assert "checkpoint saved" in process.stderr.read()
     state = rundir.RunDir(run).load_checkpoint()
     assert state["learner"]["received"] == state["counters"]["env_steps"]
@@ -144,18 +146,97 @@ def test_sigterm_checkpoints_the_learner_and_the_run_resumes(tmp_path):
     assert summary["transitions_received"] == summary["env_steps"]
 
 
+#: The updates the synchronous learning test makes in its 12000-step budget (about 3,850:
+#: 0.5 per env step after the warm-up), which the async test waits for.
+SYNC_UPDATES = 3800
+#: Resumes the async test may need on a busy machine (the wait's bound), each sized for the
+#: missing updates at the rate the learner kept so far, 4000 to 100000 steps.
+MAX_RESUMES = 10
+
+
 def test_async_sac_learns_minimum_time_dot_reacher(tmp_path):
-    """Async SAC at 250 Hz (dt 4 ms) improves clearly over the initial policy: the same
-    budget and threshold as the synchronous learning test (about 35 s)."""
+    """Async SAC at 250 Hz (dt 4 ms) improves clearly over the initial policy once its learner
+    has made the synchronous learning test's updates (its threshold; about 35 s when idle).
+
+    How many updates the learner fits into a step budget depends on the machine, not on the
+    code: it runs niced beside the actor's real-time loop, and with other processes on the
+    cores it made 730 to 3,500 updates in 12000 steps; below about 3,000 the policy had not
+    learned yet, which read as "the actor never took up the learner's weights" (it did: the
+    policy reads equal the updates). So the run is resumed, for as many steps as the missing
+    updates need at the rate so far, until the learner has made them: the test waits for the
+    event it needs instead of assuming a speed."""
+    import math
+
     run = tmp_path / "learn"
     assert main(["train", "--env", "dot-reacher-easy", "--time-limit", "50", "--hidden",
                  "64,64", "--steps", "12000", "--threads", "1", "--learner-threads", "1",
                  "--quiet", "--seed", "0", "--mode", "async", "--realtime", "--dt", "0.004",
                  "--run-dir", str(run)]) == 0
+    first = summary = json.loads((run / "summary.json").read_text())
+    reads = first["policy_reads"]  # new weights taken up (each session counts its own)
+    for _ in range(MAX_RESUMES):
+        if summary["updates"] >= SYNC_UPDATES:
+            break
+        rate = max(summary["updates"] / summary["step"], 1e-3)  # updates per step so far
+        more = min(max(math.ceil(1.2 * (SYNC_UPDATES - summary["updates"]) / rate), 4000),
+                   100_000)
+        assert main(["train", "--resume", str(run), "--steps", str(summary["step"] + more),
+                     "--quiet"]) == 0
+        summary = json.loads((run / "summary.json").read_text())
+        reads += summary["policy_reads"]
+    assert summary["updates"] >= SYNC_UPDATES, summary
     initial = initial_policy_returns(steps=12000, time_limit=50, reset_penalty=20, seed=1)
     learned = [float(r["return"]) for r in read_rows(run / "episodes.csv")][-20:]
-    summary = json.loads((run / "summary.json").read_text())
     assert summary["updates"] > 1000
-    assert summary["policy_reads"] > 100, summary  # the actor acts with the learner's weights
+    assert reads > 100, (reads, first)  # the actor acts with the learner's weights
     assert np.mean(learned) > 0.25 * np.mean(initial), (np.mean(learned), np.mean(initial),
                                                         summary)
+
+
+def _children(pid: int) -> list[int]:
+    """The processes whose parent is `pid` (from /proc)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def test_the_learner_process_ends_when_its_actor_is_killed(tmp_path):
+    """SIGKILL of the actor: its learner process must not go on updating for no one (it had
+    a backlog of allowed updates to work through first: minutes of a core, starving the next
+    run on the machine)."""
+    import os
+    import signal
+
+    run = tmp_path / "r"
+    # A cap far above what the learner can do: it always has an update allowed.
+    process = spawn("train", *FAST, "--mode", "async", "--steps", "1000000",
+                    "--max-updates-per-step", "1000", "--log-every", "100", "--run-dir", str(run))
+    try:
+        wait_for(lambda: (run / "metrics.csv").is_file() and any(
+            r["updates"] not in ("", "0") for r in read_rows(run / "metrics.csv")),
+            timeout=600, what="the learner's first updates", process=process)
+        learners = _children(process.pid)
+        assert learners, "no learner process"
+    finally:
+        process.send_signal(signal.SIGKILL)
+        process.wait()
+
+    def ended(pid: int) -> bool:
+        try:
+            return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"
+        except OSError:
+            return True
+
+    try:
+        wait_for(lambda: all(ended(pid) for pid in learners), timeout=120,
+                 what="the orphaned learner to end")
+    finally:
+        for pid in learners:
+            if not ended(pid):
+                os.kill(pid, signal.SIGKILL)
