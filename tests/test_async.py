@@ -12,7 +12,14 @@ import torch
 from mintime.cli import main
 from mintime.loops.learner_process import SharedPolicy
 from tests import helpers
-from tests.helpers import initial_policy_returns, one_line_error, read_rows, spawn, wait_for
+from tests.helpers import (
+    TOKEN,
+    initial_policy_returns,
+    one_line_error,
+    read_rows,
+    spawn,
+    wait_for,
+)
 
 # The shared fast run with a one-thread learner process.
 FAST = [*helpers.FAST, "--learner-threads", "1"]
@@ -97,7 +104,7 @@ def test_eval_mode_acts_with_a_snapshot_and_learns_nothing(async_run, tmp_path):
     (["--mode", "remote-local"], "needs --remote"),
     (["--mode", "remote-local", "--remote", "localhost:5555"], "tcp://HOST:PORT"),
     (["--mode", "remote-local", "--remote", "tcp://127.0.0.1:1"], "--token"),
-    (["--mode", "remote-local", "--remote", "tcp://127.0.0.1:1", "--token", "t",
+    (["--mode", "remote-local", "--remote", "tcp://127.0.0.1:1", "--token", TOKEN,
       "--on-learner-loss", "wait"], "on_learner_loss"),
     (["--mode", "eval"], "needs --policy"),
     (["--mode", "eval", "--policy", "/nonexistent/step_1.pt"], "no such snapshot"),

@@ -537,7 +537,7 @@ def test_a_weak_token_is_refused_with_one_line(command, how, tmp_path, capsys, m
             "env-server": ["env-server", "--listen", "tcp://127.0.0.1:0"],
             "train": ["train", *FAST, "--mode", "remote-local", "--remote",
                       "tcp://127.0.0.1:9"]}[command]
-    for i, weak in enumerate((" ", "only-15-chars..")):
+    for i, weak in enumerate((" ", "only-15-chars..", "ab" * 12)):
         if command == "train":
             args = [*args, "--run-dir", str(tmp_path / f"r{i}")]
         if how == "flag":
@@ -548,6 +548,7 @@ def test_a_weak_token_is_refused_with_one_line(command, how, tmp_path, capsys, m
         assert status == 2
         err = one_line_error(capsys)
         assert "16 non-whitespace characters" in err and "secrets.token_urlsafe" in err
+        assert not (tmp_path / f"r{i}").exists()  # refused before the run directory is made
 
 
 def test_listening_on_every_interface_warns():

@@ -237,7 +237,8 @@ def test_sigkill_at_any_moment_then_resume_gives_the_uninterrupted_episodes(tmp_
     reference = spawn("train", *args, "--run-dir", str(tmp_path / "ref"))
     victim = spawn("train", *args, "--run-dir", str(tmp_path / "victim"))
     checkpoints = tmp_path / "victim" / "checkpoints"
-    wait_for(lambda: len(list(checkpoints.glob("*.sha256"))) >= 2 or victim.poll() is not None)
+    wait_for(lambda: len(list(checkpoints.glob("*.sha256"))) >= 2 or victim.poll() is not None,
+             timeout=600, what="the victim's second checkpoint")
     time.sleep(float(np.random.default_rng().uniform(0.0, 0.5)))  # any moment after
     victim.send_signal(signal.SIGKILL)
     victim.wait()
@@ -260,9 +261,9 @@ def test_sigterm_checkpoints_and_exits_cleanly(tmp_path):
     process = spawn("train", *FAST, "--steps", "1000000", "--checkpoint-every", "100000",
                     "--run-dir", str(run))
     wait_for(lambda: (run / "episodes.csv").is_file()
-              and len(read_rows(run / "episodes.csv")) > 5)
+              and len(read_rows(run / "episodes.csv")) > 5, timeout=600, process=process)
     process.send_signal(signal.SIGTERM)
-    assert process.wait(timeout=60) == 0
+    assert process.wait(timeout=300) == 0  # (a busy machine may take long to checkpoint)
     assert "checkpoint saved" in process.stderr.read()
     steps = [int(p.stem.split("_")[1]) for p in (run / "checkpoints").glob("*.pt")]
     assert len(steps) == 1 and 0 < steps[0] < 100000

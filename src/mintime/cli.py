@@ -27,11 +27,11 @@ from pathlib import Path
 
 import mintime
 from mintime.errors import TrainingDiverged, UserError
+from mintime.files import USER_PATH_ERRORS
 from mintime.runtime import configure_torch, one_line
 
 #: OS errors on a path the user gave (`--config DIR`, `--out` on a missing disk): the user's
 #: to fix. Others (a full disk, a broken pipe, a socket) are not caught: they show a traceback.
-USER_PATH_ERRORS = (FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError)
 
 
 def _envs_command(args: argparse.Namespace) -> int:
@@ -120,6 +120,9 @@ def _check_token(token: str | None) -> None:
     if not token:
         raise UserError("the remote modes need --token SECRET (or the MINTIME_TOKEN "
                         "environment variable)")
+    from mintime.remote.wire import check_token
+
+    check_token(token)  # (before the run directory is created)
 
 
 def _default_run_dir(config) -> str:

@@ -56,6 +56,8 @@ MAX_META_ITEMS = 32
 MAX_INT = 2**62  # seq, n, echo
 #: The least number of non-whitespace characters in a shared token.
 MIN_TOKEN_CHARS = 16
+#: ... and at least this many different ones (a repeated character or pair carries no secret).
+MIN_TOKEN_DISTINCT = 6
 
 #: Dtypes that may cross the wire: booleans, integers and floats, little-endian.
 ALLOWED_DTYPES = frozenset(
@@ -115,9 +117,11 @@ def check_token(token: str | bytes | None) -> str | bytes:
     """``token`` if it is strong enough to be the only thing keeping others off the robot; else
     a UserError saying why and how to make one."""
     text = token.decode("utf-8", "replace") if isinstance(token, bytes) else (token or "")
-    if len("".join(text.split())) < MIN_TOKEN_CHARS:
+    visible = "".join(text.split())
+    if len(visible) < MIN_TOKEN_CHARS or len(set(visible)) < MIN_TOKEN_DISTINCT:
         raise UserError(
-            f"the token must have at least {MIN_TOKEN_CHARS} non-whitespace characters (it is "
+            f"the token must have at least {MIN_TOKEN_CHARS} non-whitespace characters, not one "
+            f"pattern repeated (it is "
             "the only thing that keeps others off the robot); generate one with: "
             "python -c 'import secrets; print(secrets.token_urlsafe(24))'")
     return token
