@@ -86,39 +86,22 @@ def _provenance(study: str) -> list[str]:
 def draw(lines: list[str], name: str, plot: Any, *args: Any, **kwargs: Any) -> list[dict]:
     """Draw one figure and link it in `lines`; when its inputs cannot make it (at a small scale
     a run may finish no task episode), say so in `lines` instead. Its rows, or []."""
-    runs = args[0]
-    if plot is not _hits_plot() and args[1:2] in (("return",),):
-        runs, left_out = with_episodes(runs)
-        if left_out:
-            lines.append(f"- {name}: {len(left_out)} of {len(args[0])} runs finished no task "
-                         f"episode and are not in the curve: "
-                         f"{', '.join(r.name for r in left_out)}")
-        if not runs:
-            return []
-        args = (runs, *args[1:])
+    from mintime.plots import curves
+
+    left_out: list[Path] = []
+    if plot is curves:
+        kwargs = {**kwargs, "left_out": left_out}  # the runs with no value yet, named below
     try:
         rows = plot(*args, **kwargs)
     except UserError as error:
         lines.append(f"- {name}: not drawn ({error})")
         return []
+    if left_out:
+        lines.append(f"- {name}: {len(left_out)} of {len(args[0])} runs have no value yet (no "
+                     f"finished task episode or evaluation) and are not in the curve: "
+                     f"{', '.join(r.name for r in left_out)}")
     lines += [f"![{name}](figures/{name})", ""]
     return rows
-
-
-def _hits_plot() -> Any:
-    from mintime.plots import hits_histogram
-
-    return hits_histogram
-
-
-def with_episodes(runs: Sequence[Path]) -> tuple[list[Path], list[Path]]:
-    """The runs whose episodes.csv holds a finished task episode, and the others."""
-    from mintime.rundir import read_csv
-
-    kept, left_out = [], []
-    for run in runs:
-        (kept if read_csv(run / "episodes.csv") else left_out).append(run)
-    return kept, left_out
 
 
 def training_time(runs: Sequence[Path]) -> float:
