@@ -327,3 +327,24 @@ def test_disk_full_during_a_run_exit_2_no_tmp_and_the_checkpoints_before_intact(
         checkpoint_state(run / "checkpoints" / f"step_{step}.pt")
     monkeypatch.undo()  # space again: the run continues from its newest checkpoint
     assert main(["train", "--resume", str(run), "--steps", "1000", "--quiet"]) == 0
+
+
+def test_an_async_resume_from_a_state_that_does_not_fit_is_exit_2_one_line(tmp_path, capsys):
+    """In --mode async the actor loads the checkpoint's agent itself (its weights and its
+    exploration generator) before the learner process starts: a state of other shapes is one
+    line, exit 2, there too (it was a RuntimeError traceback), and nothing changes."""
+    from mintime.rundir import to_plain
+
+    run = tmp_path / "async"
+    assert main(["train", *FAST, "--mode", "async", "--steps", "400", "--checkpoint-every",
+                 "200", "--quiet", "--run-dir", str(run)]) == 0
+    for step in steps_in(run / "checkpoints"):
+        path = run / "checkpoints" / f"step_{step}.pt"
+        state = checkpoint_state(path)
+        state["agent"]["actor"] = {k: torch.zeros(1) for k in state["agent"]["actor"]}
+        write_checkpoint(path, torch_bytes(to_plain(state)))
+    capsys.readouterr()
+    before = tree_digest(run)
+    assert main(["train", "--resume", str(run), "--steps", "600", "--quiet"]) == 2
+    assert "does not fit" in one_line_error(capsys)
+    assert tree_digest(run) == before

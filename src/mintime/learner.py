@@ -33,8 +33,10 @@ gain the seed axis, and `update` reports which seeds diverged.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -212,7 +214,7 @@ class Learner:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore `state_dict`; a UserError (one line) for a state that does not fit."""
-        try:
+        with state_fits("learner"):
             self.agent.load_state_dict(state["agent"])
             self.buffer.load_state_dict(state["buffer"])
             self.updates = int(state["learner"]["updates"])
@@ -222,11 +224,6 @@ class Learner:
                 self.metric_count = int(state["metric_count"])
             if "torch_rng" in state:
                 torch.set_rng_state(state["torch_rng"])
-        except KeyError as error:
-            raise UserError(f"the checkpoint's learner state lacks {error}") from None
-        except (TypeError, ValueError, RuntimeError, AttributeError, IndexError) as error:
-            raise UserError(f"the checkpoint's learner state does not fit this run "
-                            f"({one_line(error, True)})") from None
 
     def snapshot(self, env_steps: int) -> dict[str, Any]:
         """A policy snapshot's payload (`snapshots/step_N.pt`): what `mintime evaluate` and
@@ -238,3 +235,16 @@ def snapshot_payload(agent: Any, env_steps: int, config: TrainConfig) -> dict[st
     """The snapshot of `agent`'s policy (for an actor that holds a policy, not a learner)."""
     return {"env_steps": env_steps, "agent": type(agent).__name__,
             "policy": agent.policy_state_dict(), "config": config.to_dict()}
+
+
+@contextlib.contextmanager
+def state_fits(what: str) -> Iterator[None]:
+    """Loading a checkpoint's `what` state inside: a UserError (one line) when it lacks a key or
+    does not fit this run (wrong shapes, types), instead of a traceback."""
+    try:
+        yield
+    except KeyError as error:
+        raise UserError(f"the checkpoint's {what} state lacks {error}") from None
+    except (TypeError, ValueError, RuntimeError, AttributeError, IndexError) as error:
+        raise UserError(f"the checkpoint's {what} state does not fit this run "
+                        f"({one_line(error, True)})") from None

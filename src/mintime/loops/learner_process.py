@@ -36,6 +36,7 @@ from mintime.learner import (
     resolve_device,
     seeds,
     snapshot_payload,
+    state_fits,
 )
 
 #: Seconds the actor waits for the learner's state at a checkpoint before declaring it dead.
@@ -203,8 +204,9 @@ class LearnerProcess:
             if "torch_rng" in resume_state:
                 init["torch_rng"] = resume_state["torch_rng"]
             # The learner's weights; the actor's exploration noise is its own generator's.
-            self.agent.load_state_dict({**resume_state["agent"],
-                                        "act_gen": resume_state["actor_act_gen"]})
+            with state_fits("actor"):
+                self.agent.load_state_dict({**resume_state["agent"],
+                                            "act_gen": resume_state["actor_act_gen"]})
             self._first_updates = resume_state["learner"]["updates"]
         context = mp.get_context("spawn")
         self._transitions, self._replies = context.Queue(), context.Queue()
