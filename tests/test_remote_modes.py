@@ -396,14 +396,14 @@ def test_a_replayed_env_server_session_is_not_executed_again():
     server while another client runs: nothing is executed again, the running client's env is
     untouched (a replayed make would have taken the env over)."""
     from mintime.remote.env_server import RemoteGoalEnv
-    from tests.test_transport import Recorder
+    from tests.test_transport import Relay
 
     port = free_port()
     server = spawn("env-server", "--listen", f"tcp://127.0.0.1:{port}", "--token", TOKEN,
                    "--quiet")
     try:
         wait_for(lambda: replay_probe(port), what="the env server to listen", process=server)
-        recorder = Recorder(port)
+        recorder = Relay(port)
         first = RemoteGoalEnv(f"tcp://127.0.0.1:{recorder.port}", TOKEN, "dot-reacher-easy",
                               {}, 0)
         first.reset()

@@ -328,10 +328,12 @@ def test_a_cut_link_loses_and_duplicates_nothing() -> None:
 
 
 class Relay:
-    """A TCP relay on loopback standing in for a flaky link between robot and learner.
+    """A TCP relay on loopback standing in for the path between robot and learner.
 
     While ``blackhole`` is set it swallows the robot's bytes (as a dying link does); `cut`
     drops every connection, and both ZeroMQ ends reconnect through the relay by themselves.
+    ``up`` and ``down`` record each connection's forwarded bytes (client -> server, server ->
+    client): what someone on the path can capture, and later replay.
     """
 
     def __init__(self, upstream_port: int) -> None:
@@ -340,6 +342,8 @@ class Relay:
         self.port = self.listener.getsockname()[1]
         self.blackhole = False
         self.connections: list[socket.socket] = []
+        self.up: list[bytearray] = []
+        self.down: list[bytearray] = []
         self.lock = threading.Lock()
         threading.Thread(target=self._accept, daemon=True).start()
 
@@ -352,13 +356,19 @@ class Relay:
             upstream = socket.create_connection(("127.0.0.1", self.upstream_port))
             with self.lock:
                 self.connections += [client, upstream]
-            threading.Thread(target=self._copy, args=(client, upstream, True), daemon=True).start()
-            threading.Thread(target=self._copy, args=(upstream, client, False), daemon=True).start()
+                self.up.append(bytearray())
+                self.down.append(bytearray())
+            for source, sink, log, upward in ((client, upstream, self.up[-1], True),
+                                              (upstream, client, self.down[-1], False)):
+                threading.Thread(target=self._copy, args=(source, sink, log, upward),
+                                 daemon=True).start()
 
-    def _copy(self, source: socket.socket, sink: socket.socket, to_learner: bool) -> None:
+    def _copy(self, source: socket.socket, sink: socket.socket, log: bytearray,
+              to_learner: bool) -> None:
         try:
-            while data := source.recv(4096):
+            while data := source.recv(65536):
                 if not (to_learner and self.blackhole):
+                    log += data
                     sink.sendall(data)
         except OSError:
             pass
@@ -847,47 +857,6 @@ def test_a_flood_of_forged_large_messages_does_not_lose_the_learner(tmp_path: Pa
         learner.wait()
 
 
-class Recorder:
-    """A TCP relay on loopback that records each connection's bytes, both ways: what someone on
-    the path between the two ends can capture (and later replay)."""
-
-    def __init__(self, upstream_port: int) -> None:
-        self.upstream_port = upstream_port
-        self.listener = socket.create_server(("127.0.0.1", 0))
-        self.port = self.listener.getsockname()[1]
-        self.down: list[bytearray] = []  # per connection: server -> client
-        self.up: list[bytearray] = []  # per connection: client -> server
-        threading.Thread(target=self._accept, daemon=True).start()
-
-    def _accept(self) -> None:
-        while True:
-            try:
-                client, _ = self.listener.accept()
-            except OSError:
-                return
-            upstream = socket.create_connection(("127.0.0.1", self.upstream_port))
-            self.down.append(bytearray())
-            self.up.append(bytearray())
-            for source, sink, log in ((client, upstream, self.up[-1]),
-                                      (upstream, client, self.down[-1])):
-                threading.Thread(target=self._copy, args=(source, sink, log), daemon=True).start()
-
-    @staticmethod
-    def _copy(source: socket.socket, sink: socket.socket, log: bytearray) -> None:
-        try:
-            while data := source.recv(65536):
-                log += data
-                sink.sendall(data)
-        except OSError:
-            pass
-        finally:
-            source.close()
-            sink.close()
-
-    def close(self) -> None:
-        self.listener.close()
-
-
 class Replayer:
     """A fake server on loopback that answers every connection with recorded bytes."""
 
@@ -935,7 +904,7 @@ def record_a_session(n: int) -> bytes:
     """What the learner sent a robot in an earlier run, captured on the path: acks up to ``n``
     transitions persisted, and a policy of version 10000."""
     learner = LearnerEndpoint.bind(LOOPBACK, TOKEN)
-    recorder = Recorder(int(learner.address.rsplit(":", 1)[1]))
+    recorder = Relay(int(learner.address.rsplit(":", 1)[1]))
     robot = RobotEndpoint.connect(f"tcp://127.0.0.1:{recorder.port}", TOKEN)
     try:
         for seq in range(n):
