@@ -54,6 +54,15 @@ while True:
 """
 
 
+def end(child, watchdog: int | None) -> None:
+    """Leave no process behind: the task's child and, if still there, its watchdog."""
+    if child.poll() is None:
+        child.kill()
+        child.wait()
+    if watchdog and not gone(watchdog):
+        os.kill(watchdog, signal.SIGKILL)
+
+
 def gone(pid: int) -> bool:
     """Whether process `pid` has exited (a zombie nobody reaped counts as exited)."""
     try:
@@ -219,11 +228,7 @@ def test_sigkill_of_the_create2_task_stops_the_robot_within_two_cycles(sim, tmp_
         assert all((left, right) == (0, 0) for t, left, right in sim.drive_log() if t >= stop)
         assert (sim.world.left, sim.world.right) == (0, 0)
     finally:
-        if child.poll() is None:
-            child.kill()
-            child.wait()
-        if watchdog and not gone(watchdog):
-            os.kill(watchdog, signal.SIGKILL)
+        end(child, watchdog)
 
 
 # -- the Vector ----------------------------------------------------------------------------------
@@ -286,11 +291,7 @@ def test_sigkill_of_the_vector_task_stops_the_robot_within_two_cycles(vector_hos
         wait_for(lambda: host.connections == 0, timeout=30)
         assert wheels(world, host) == (0.0, 0.0)
     finally:
-        if child.poll() is None:
-            child.kill()
-            child.wait()
-        if watchdog and not gone(watchdog):
-            os.kill(watchdog, signal.SIGKILL)
+        end(child, watchdog)
 
 
 def test_a_clean_close_of_the_vector_task_ends_its_watchdog_without_a_stop(vector_host,
