@@ -247,3 +247,41 @@ def test_the_learner_process_ends_when_its_actor_is_killed(tmp_path):
         for pid in learners:
             if not ended(pid):
                 os.kill(pid, signal.SIGKILL)
+
+
+def test_a_copied_learner_state_shares_no_memory_with_the_learner():
+    """The learner process answers a checkpoint request with `state_dict(copy=True)`, which its
+    queue's feeder thread pickles later (moving each tensor's storage into shared memory) while
+    updates go on. A tensor shared with the live learner is then written by one thread while
+    another moves it: heap corruption ("malloc_consolidate(): unaligned fastbin chunk detected"
+    and a dead learner, seen once under load). So no storage may be shared."""
+    import torch
+
+    from mintime.config import TrainConfig
+    from mintime.learner import Learner, resolve_device
+    from mintime.registry import make
+
+    config = TrainConfig.from_dict({"env": "dot-reacher-easy", "hidden": [16, 16],
+                                    "warmup": 40, "batch_size": 32, "steps": 100}, "the test")
+    env = make(config.env)
+    learner = Learner(config, env.observation_space, env.action_space, resolve_device("cpu"))
+    obs, _ = env.reset(seed=0)
+    for _ in range(64):
+        action = env.action_space.sample()
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        learner.add(obs, action, reward, next_obs, terminated)
+        obs = next_obs if not (terminated or truncated) else env.reset()[0]
+    learner.update(step=64)
+
+    def pointers(value) -> set[int]:
+        if isinstance(value, torch.Tensor):
+            return {value.untyped_storage().data_ptr()} if value.numel() else set()
+        if isinstance(value, dict):
+            return set().union(*map(pointers, value.values())) if value else set()
+        if isinstance(value, list | tuple):
+            return set().union(*map(pointers, value)) if value else set()
+        return set()
+
+    live = pointers(learner.state_dict(copy=False)) | pointers(learner.metric_sum)
+    copied = pointers(learner.state_dict(copy=True))
+    assert copied and not (copied & live)

@@ -209,7 +209,10 @@ class Learner:
             agent = copying.deepcopy(agent)
         return {"agent": agent, "buffer": self.buffer.state_dict(copy=True),
                 "learner": {"updates": self.updates, "received": self.received},
-                "metric_sum": self.metric_sum.cpu(), "metric_count": self.metric_count,
+                # (a copy: `.cpu()` of a CPU tensor is the tensor itself, and the learner
+                # process's queue shares it into shared memory while updates add to it)
+                "metric_sum": self.metric_sum.to("cpu", copy=True),
+                "metric_count": self.metric_count,
                 "torch_rng": torch.get_rng_state()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
