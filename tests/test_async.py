@@ -282,6 +282,8 @@ def test_a_copied_learner_state_shares_no_memory_with_the_learner():
             return set().union(*map(pointers, value)) if value else set()
         return set()
 
-    live = pointers(learner.state_dict(copy=False)) | pointers(learner.metric_sum)
-    copied = pointers(learner.state_dict(copy=True))
+    # Both states stay alive while compared: a freed temporary's address may be reused.
+    live_state, copied_state = learner.state_dict(copy=False), learner.state_dict(copy=True)
+    live = pointers(live_state) | pointers(learner.metric_sum)
+    copied = pointers(copied_state)
     assert copied and not (copied & live)
