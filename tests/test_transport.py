@@ -353,7 +353,11 @@ class Relay:
                 client, _ = self.listener.accept()
             except OSError:
                 return
-            upstream = socket.create_connection(("127.0.0.1", self.upstream_port))
+            try:
+                upstream = socket.create_connection(("127.0.0.1", self.upstream_port))
+            except OSError:  # the server has gone (a test's end): drop this connection
+                client.close()
+                continue
             with self.lock:
                 self.connections += [client, upstream]
                 self.up.append(bytearray())
