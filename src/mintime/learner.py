@@ -81,10 +81,10 @@ def _is_dict(space: Any) -> bool:
     return isinstance(space, gym.spaces.Dict)
 
 
-def make_agent(config: TrainConfig, observation_space: Any, action_space: Any, seed: int,
-               device: torch.device) -> Any:
+def make_agent(config: TrainConfig, observation_space: Any, action_space: Any,
+               seed: int | list[int], device: torch.device) -> Any:
     """SAC for a vector observation; PixelSAC (Appendix A.2) for a `pixels` (+ `proprio`,
-    `prev_action`) dict."""
+    `prev_action`) dict. A list of seeds: a stack of SAC agents (stacked seeds)."""
     act_dim = int(np.prod(action_space.shape))
     if _is_dict(observation_space):
         from mintime.agents.pixel_sac import PixelSAC
@@ -102,9 +102,10 @@ def make_agent(config: TrainConfig, observation_space: Any, action_space: Any, s
                device=device)
 
 
-def make_buffer(config: TrainConfig, observation_space: Any, action_space: Any, seed: int,
-                device: torch.device, size: int | None = None) -> Any:
-    """A flat replay buffer for vectors, a frame buffer (uint8 pixels) for a dict."""
+def make_buffer(config: TrainConfig, observation_space: Any, action_space: Any,
+                seed: int | list[int], device: torch.device, size: int | None = None) -> Any:
+    """A flat replay buffer for vectors, a frame buffer (uint8 pixels) for a dict. A list of
+    seeds: a stack of flat buffers."""
     size = config.buffer_size if size is None else size
     if _is_dict(observation_space):
         from mintime.replay import PixelReplayBuffer
@@ -158,11 +159,7 @@ class Learner:
     def updates_owed(self, env_steps_before: int, env_steps: int) -> int:
         """Sync: the updates due after the env went from `env_steps_before` to `env_steps`
         (one per `update_every` multiple crossed, after the warm-up, with a batch stored)."""
-        c = self.config
-        crossed = env_steps // c.update_every - env_steps_before // c.update_every
-        if crossed and env_steps >= c.warmup and len(self.buffer) >= c.batch_size:
-            return crossed
-        return 0
+        return updates_owed(self.config, env_steps_before, env_steps, len(self.buffer))
 
     def updates_allowed(self) -> int:
         """Async / remote-local: the cap on the updates done so far, `max_updates_per_step`
@@ -234,10 +231,131 @@ class Learner:
         return snapshot_payload(self.agent, env_steps, self.config)
 
 
-def snapshot_payload(agent: Any, env_steps: int, config: TrainConfig) -> dict[str, Any]:
-    """The snapshot of `agent`'s policy (for an actor that holds a policy, not a learner)."""
+class StackedLearner:
+    """The learners of N seeds of one run as one stack (stacked seeds): one agent whose
+    networks carry a leading seed axis, one replay buffer with the same axis, and the sync
+    schedule, which every seed follows together because their envs step in lockstep.
+
+    Seed k is exactly the ordinary `Learner` of `config.replace(seed=run_seeds[k])`: the
+    agent and buffer are seeded from each run seed as a single run's are, and
+    :meth:`lane_state` / :meth:`load_lane_states` convert to and from N ordinary
+    `Learner.state_dict`s, so each seed's checkpoint is an ordinary run's. Vector observations
+    (SAC) only.
+
+    A seed whose update is not finite is reported by :meth:`update` and left to the caller
+    to stop; no arithmetic crosses seeds, so the others go on exactly as alone.
+    """
+
+    def __init__(self, config: TrainConfig, run_seeds: list[int], observation_space: Any,
+                 action_space: Any, device: torch.device) -> None:
+        if _is_dict(observation_space):
+            raise UserError("stacked seeds train vector-observation (SAC) tasks only; "
+                            "train pixel tasks one seed per process")
+        per_seed = [seeds(s) for s in run_seeds]
+        self.config = config
+        self.run_seeds = list(run_seeds)
+        self.device = device
+        self.agent = make_agent(config, observation_space, action_space,
+                                [s["agent"] for s in per_seed], device)
+        self.buffer = make_buffer(config, observation_space, action_space,
+                                  [s["buffer"] for s in per_seed], device)
+        n = len(run_seeds)
+        self.updates = 0  # updates done (every seed did each), summed over resumes
+        self.received = 0  # transitions added per seed, summed over resumes
+        self.metric_sum = torch.zeros(n, len(METRIC_KEYS), device=device)
+        self.metric_count = np.zeros(n, dtype=np.int64)
+
+    def add(self, obs: Any, action: Any, reward: Any, next_obs: Any, terminated: Any) -> None:
+        """Store one transition per seed, `(N, ...)` each."""
+        self.buffer.add(obs, action, reward, next_obs, terminated)
+        self.received += 1
+
+    def updates_owed(self, env_steps_before: int, env_steps: int) -> int:
+        """As `Learner.updates_owed`: every seed has taken the same env steps."""
+        return updates_owed(self.config, env_steps_before, env_steps, len(self.buffer))
+
+    def update(self) -> dict[int, str]:
+        """One update of every seed. Returns the seeds (indices) whose metrics were not finite,
+        each with the names of those metrics; the finite seeds' metrics are added to their
+        sums."""
+        metrics = self.agent.update(self.buffer.sample(self.config.batch_size))
+        values = torch.stack([metrics[k] for k in METRIC_KEYS], dim=1)  # (N, metrics)
+        self.updates += 1
+        finite = torch.isfinite(values).all(dim=1)
+        self.metric_sum += torch.where(finite[:, None], values, 0.0)
+        finite_np = finite.cpu().numpy()
+        self.metric_count += finite_np
+        if finite_np.all():
+            return {}
+        bad = values.cpu().numpy()
+        return {int(k): ", ".join(name for name, v in zip(METRIC_KEYS, bad[k], strict=True)
+                                  if not np.isfinite(v))
+                for k in np.flatnonzero(~finite_np)}
+
+    def take_metrics(self, lane: int) -> dict[str, float]:
+        """Seed `lane`'s metric means since its last call (empty when no update happened)."""
+        count = int(self.metric_count[lane])
+        if not count:
+            return {}
+        means = (self.metric_sum[lane] / count).tolist()
+        self.metric_sum[lane].zero_()
+        self.metric_count[lane] = 0
+        return dict(zip(METRIC_KEYS, means, strict=True))
+
+    # -- what is persisted: one ordinary learner state per seed -------------------------------
+    def lane_state(self, lane: int) -> dict[str, Any]:
+        """Seed `lane`'s state as an ordinary `Learner.state_dict` (copies)."""
+        return {"agent": self.agent.seed_state_dict(lane),
+                "buffer": self.buffer.seed_state_dict(lane, copy=True),
+                "learner": {"updates": self.updates, "received": self.received},
+                "metric_sum": self.metric_sum[lane].to("cpu", copy=True),
+                "metric_count": int(self.metric_count[lane]),
+                "torch_rng": torch.get_rng_state()}
+
+    def load_lane_states(self, states: list[dict[str, Any]]) -> None:
+        """Restore one ordinary learner state per seed; a UserError (one line) for states
+        that do not fit this stack or were not saved together."""
+        with state_fits("learner"):
+            self.agent.load_seed_state_dicts([s["agent"] for s in states])
+            self.buffer.load_seed_state_dicts([s["buffer"] for s in states])
+            counts = {(int(s["learner"]["updates"]), int(s["learner"]["received"]))
+                      for s in states}
+            if len(counts) != 1:
+                raise UserError(f"the seeds' checkpoints were not saved together (updates, "
+                                f"transitions: {sorted(counts)})")
+            self.updates, self.received = counts.pop()
+            for k, s in enumerate(states):
+                self.metric_sum[k] = s["metric_sum"].to(self.device)
+                self.metric_count[k] = int(s["metric_count"])
+
+    def lane_agent(self, lane: int) -> Any:
+        """Seed `lane`'s policy as an ordinary agent (for evaluation: it acts, never learns)."""
+        return type(self.agent).from_policy_state_dict(
+            self.agent.seed_policy_state_dict(lane), device=self.device)
+
+    def snapshot(self, lane: int, env_steps: int, config: TrainConfig) -> dict[str, Any]:
+        """Seed `lane`'s policy snapshot: an ordinary run's."""
+        return snapshot_payload(self.agent, env_steps, config,
+                                self.agent.seed_policy_state_dict(lane))
+
+
+def snapshot_payload(agent: Any, env_steps: int, config: TrainConfig,
+                     policy: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The snapshot of `agent`'s policy (for an actor that holds a policy, not a learner);
+    `policy`: one seed's policy state of a stacked agent."""
     return {"env_steps": env_steps, "agent": type(agent).__name__,
-            "policy": agent.policy_state_dict(), "config": config.to_dict()}
+            "policy": agent.policy_state_dict() if policy is None else policy,
+            "config": config.to_dict()}
+
+
+def updates_owed(config: TrainConfig, env_steps_before: int, env_steps: int, stored: int
+                 ) -> int:
+    """The sync schedule: one update per `update_every` multiple that `env_steps` crossed, once
+    `env_steps >= warmup` and `stored` transitions hold a batch."""
+    crossed = env_steps // config.update_every - env_steps_before // config.update_every
+    if crossed and env_steps >= config.warmup and stored >= config.batch_size:
+        return crossed
+    return 0
 
 
 @contextlib.contextmanager

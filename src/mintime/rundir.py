@@ -209,16 +209,23 @@ class RunDir:
                 (self.checkpoints / f"step_{old}{suffix}").unlink(missing_ok=True)
         return path
 
-    def load_checkpoint(self, required: Iterable[str] = ()) -> dict[str, Any] | None:
+    def load_checkpoint(self, required: Iterable[str] = (), step: int | None = None
+                        ) -> dict[str, Any] | None:
         """The newest valid checkpoint: its hash matches, it holds only tensors and plain data,
         and every key of `required` (dotted paths, "learner.updates") is in it.
 
         A newer invalid one is skipped with a warning and set aside with the run's first
         write. Returns None when there are no checkpoints at all; raises UserError (one line,
-        each invalid checkpoint's reason) when there are some but none is valid.
+        each invalid checkpoint's reason) when there are some but none is valid. `step`: the
+        checkpoint of that step and no other (a stack of seeds resumes from the checkpoints
+        its members saved together).
         """
         required = tuple(required)
         steps = self.checkpoint_steps()
+        if step is not None:
+            if step not in steps:
+                raise UserError(f"{self.checkpoints} has no checkpoint of step {step:,}")
+            steps = [step]
         problems: list[tuple[Path, str, bool]] = []  # (file, reason, its contents are bad)
         for step in reversed(steps):
             path = self.checkpoints / f"step_{step}.pt"

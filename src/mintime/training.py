@@ -21,6 +21,7 @@ Only the CLI and the sweep import this module.
 from __future__ import annotations
 
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -208,3 +209,120 @@ def choose_time_limit(config: TrainConfig, run: RunDir) -> TrainConfig:
     })
     run.write_config(config)
     return config
+
+
+# -- stacked seeds ---------------------------------------------------------------------------
+def train_stacked(config: TrainConfig, seeds: Sequence[int], run_dirs: Sequence[str | Path],
+                  quiet: bool = False, own_process: bool = True) -> dict[int, int]:
+    """Train `config` once per seed as one stack of seeds in this process (stacked seeds):
+    seed k's run is `config.replace(seed=k)` in `run_dirs[k]`, exactly the ordinary run.
+    Returns each seed's exit status (0 done or stopped by a signal, 1 diverged).
+
+    A directory that does not exist is a new run; one with a `summary.json` is finished and
+    skipped; the members of an earlier stack (their `stack.json`) resume together from the
+    group's last checkpoint. Sync mode and vector observations (SAC) only.
+    """
+    from mintime.loops.stacked import read_stack
+
+    seeds = [int(s) for s in seeds]
+    paths = [Path(d) for d in run_dirs]
+    if not seeds or len(seeds) != len(paths):
+        raise UserError(f"train_stacked: {len(seeds)} seeds for {len(paths)} run directories")
+    if len(set(seeds)) != len(seeds) or len({p.resolve() for p in paths}) != len(paths):
+        raise UserError("train_stacked: each seed needs its own seed value and run directory")
+    check_stackable(config)
+    statuses: dict[int, int] = {}
+    fresh: list[tuple[int, Path]] = []
+    groups: dict[tuple[str, ...], list[tuple[int, Path]]] = {}
+    for seed, path in zip(seeds, paths, strict=True):
+        if (path / "summary.json").is_file():
+            statuses[seed] = 0
+        elif not path.exists():
+            fresh.append((seed, path))
+        elif (stack := read_stack(path)) is not None:
+            groups.setdefault(tuple(stack["run_dirs"]), []).append((seed, path))
+        else:
+            raise UserError(f"{path} is an ordinary run, not a member of a stack: continue it "
+                            f"alone with mintime train --resume {path}")
+    for members in groups.values():
+        statuses.update(_resume_stack(members, quiet, own_process))
+    if fresh:
+        statuses.update(_new_stack(config, fresh, quiet, own_process))
+    return statuses
+
+
+def check_stackable(config: TrainConfig) -> None:
+    """A UserError unless `config`'s runs can share a stack: the sync loop, one env step per
+    cycle, no real-time clock."""
+    if config.mode != "sync" or config.realtime or config.action_repeat != 1:
+        raise UserError(f"stacked seeds train --mode sync without --realtime or "
+                        f"--action-repeat (this run: --mode {config.mode})")
+
+
+def _new_stack(config: TrainConfig, members: list[tuple[int, Path]], quiet: bool,
+               own_process: bool) -> dict[int, int]:
+    check_task(config)  # before any directory is made
+    from mintime.loops.stacked import write_stack_files
+
+    paths = [p for _, p in members]
+    runs = [RunDir.create(path, config.replace(seed=seed)) for seed, path in members]
+    write_stack_files(paths, {"seeds": [s for s, _ in members], "run_dirs": [p.name for p in paths],
+                              "device": config.device, "stack": len(members), "checkpoint": None})
+    configs = [choose_time_limit(config.replace(seed=seed), run)
+               for (seed, _), run in zip(members, runs, strict=True)]
+    stack = _build_stack(configs, runs, paths, quiet, own_process)
+    for lane, run in zip(stack.lanes, runs, strict=True):
+        record_goal_condition(lane, run)
+    return stack.train(None, resuming=False)
+
+
+def _resume_stack(members: list[tuple[int, Path]], quiet: bool, own_process: bool
+                  ) -> dict[int, int]:
+    from mintime.loops.stacked import read_stack
+
+    stack_file = read_stack(members[0][1])
+    assert stack_file is not None
+    record = stack_file.get("checkpoint") or {}
+    runs = [RunDir.open(path) for _, path in members]
+    configs = [run.config() for run in runs]
+    states = None
+    if record:
+        states = []
+        for (seed, path), run, config in zip(members, runs, configs, strict=True):
+            step = record.get("steps", {}).get(str(seed))
+            if step is None:
+                raise UserError(f"{path / 'stack.json'} records no checkpoint of seed {seed}")
+            states.append(run.load_checkpoint(checkpoint_keys(config), step=int(step)))
+    group = [path.parent / name for name in stack_file["run_dirs"]]
+    stack = _build_stack(configs, runs, group, quiet, own_process,
+                         stopped=stack_file.get("stopped"), group_seeds=stack_file["seeds"])
+    return stack.train(states, resuming=True)
+
+
+def _build_stack(configs: list[TrainConfig], runs: list[RunDir], group: list[Path],
+                 quiet: bool, own_process: bool, stopped: dict[str, str] | None = None,
+                 group_seeds: list[int] | None = None) -> Any:
+    """The lanes (one ordinary actor loop per seed) around one stacked learner."""
+    from mintime.learner import StackedLearner
+    from mintime.loops.stacked import LaneHandle, StackedRun
+
+    first = configs[0]
+    def same(c: TrainConfig) -> bool:  # (--time-limit auto may choose per seed)
+        return c.replace(seed=first.seed, time_limit=first.time_limit,
+                         auto_time_limit=first.auto_time_limit) == first
+
+    if not all(same(c) for c in configs[1:]):
+        raise UserError(f"the runs in {', '.join(str(r.path) for r in runs)} differ in more "
+                        f"than their seed: they cannot share a stack")
+    check_stackable(first)
+    if own_process:
+        from mintime.runtime import configure_torch
+
+        configure_torch(first.threads)
+    device = resolve_device(first.device)
+    envs = [make_env(c, None, seeds(c.seed)["env"]) for c in configs]
+    learner = StackedLearner(first, [c.seed for c in configs], envs[0].observation_space,
+                             envs[0].action_space, device)
+    lanes = [ActorLoop(c, run, env, LaneHandle(learner, k, c), None, quiet=True)
+             for k, (c, run, env) in enumerate(zip(configs, runs, envs, strict=True))]
+    return StackedRun(lanes, learner, group, str(device), quiet, stopped, group_seeds)

@@ -118,31 +118,10 @@ class ActorLoop:
     def _train(self, resume_state: dict[str, Any] | None, resuming: bool) -> int:
         from mintime.robots.device import RobotSafetyStop
 
-        if resume_state is not None:
-            self._restore(resume_state)
-            self._open_logs(resume_state["logs"])
-        else:  # a new run, or one resumed before its first checkpoint: from step 0
-            self._open_logs({} if resuming else None)
-        try:
-            if resume_state is None:
-                self._apply_curriculum()
-                self.obs, _ = self.env.reset()
-            elif getattr(self.env.unwrapped, "needs_reset", False):
-                # A robot (or a remote env) is where it is, not where the checkpoint was:
-                # reset it, keeping the restored goal.
-                self._apply_curriculum()
-                self.obs, _ = self.env.reset(options={"keep_goal": True})
-        except RobotSafetyStop as stop:  # nothing new happened: the last checkpoint stands
-            self._close_logs()
-            print(f"mintime train: {stop} before the first step; fix it, then start again "
-                  f"(or --resume {self.run.path})", file=sys.stderr)
-            return SAFETY_STOP_STATUS
+        status = self.begin(resume_state, resuming)
+        if status is not None:
+            return status
         config, c = self.config, self.counters
-        every = {"checkpoint": config.checkpoint_every, "save": config.save_every,
-                 "log": config.log_every, "eval": config.eval_every or config.steps + 1}
-        due = {name: (c.step // n + 1) * n for name, n in every.items()}
-        self._session_start = (time.perf_counter(), c.env_steps, c.updates)
-        self._wall_start = time.perf_counter() - c.wall_time
         progress = ProgressBar(config.steps, c.step, self.quiet)
         ended: tuple[int, str] | None = None  # (exit status, message) of a stop mid-run
 
@@ -166,29 +145,72 @@ class ActorLoop:
                                  f"(--on-learner-loss stop); checkpoint saved, continue with: "
                                  f"mintime train --resume {self.run.path} --token ...")
                         break
-                    if c.step >= due["log"]:
-                        self._log_metrics()
-                        due["log"] = (c.step // every["log"] + 1) * every["log"]
-                    if c.step >= due["eval"] and config.eval_every:
-                        self._evaluate()
-                        due["eval"] = (c.step // every["eval"] + 1) * every["eval"]
-                    if c.step >= due["save"]:
-                        self._save_snapshot()
-                        due["save"] = (c.step // every["save"] + 1) * every["save"]
-                    if c.step >= due["checkpoint"]:
-                        self._checkpoint()
-                        due["checkpoint"] = ((c.step // every["checkpoint"] + 1)
-                                             * every["checkpoint"])
+                    self.duties()
                     if c.env_steps % 64 == 0:
                         progress.update(c.step, self.stats())
                 progress.update(c.step, self.stats(), force=True)
         finally:
             progress.close()
-        c.wall_time = time.perf_counter() - self._wall_start
         if ended is None and self._stop_signal is not None:
             name = signal.Signals(self._stop_signal).name
             ended = (0, f"{name}: stopped at step {c.step:,}; checkpoint saved. Continue with: "
                         f"mintime train --resume {self.run.path}")
+        return self.finish(ended)
+
+    def begin(self, resume_state: dict[str, Any] | None, resuming: bool) -> int | None:
+        """Open the logs (restoring `resume_state`), take the first observation and set the
+        schedule of the periodic duties. Returns an exit status when the run cannot start."""
+        from mintime.robots.device import RobotSafetyStop
+
+        if resume_state is not None:
+            self._restore(resume_state)
+            self._open_logs(resume_state["logs"])
+        else:  # a new run, or one resumed before its first checkpoint: from step 0
+            self._open_logs({} if resuming else None)
+        try:
+            if resume_state is None:
+                self._apply_curriculum()
+                self.obs, _ = self.env.reset()
+            elif getattr(self.env.unwrapped, "needs_reset", False):
+                # A robot (or a remote env) is where it is, not where the checkpoint was:
+                # reset it, keeping the restored goal.
+                self._apply_curriculum()
+                self.obs, _ = self.env.reset(options={"keep_goal": True})
+        except RobotSafetyStop as stop:  # nothing new happened: the last checkpoint stands
+            self._close_logs()
+            print(f"mintime train: {stop} before the first step; fix it, then start again "
+                  f"(or --resume {self.run.path})", file=sys.stderr)
+            return SAFETY_STOP_STATUS
+        config, c = self.config, self.counters
+        self._every = {"checkpoint": config.checkpoint_every, "save": config.save_every,
+                       "log": config.log_every, "eval": config.eval_every or config.steps + 1}
+        self._due = {name: (c.step // n + 1) * n for name, n in self._every.items()}
+        self._session_start = (time.perf_counter(), c.env_steps, c.updates)
+        self._wall_start = time.perf_counter() - c.wall_time
+        return None
+
+    def duties(self, checkpoints: bool = True) -> None:
+        """After a cycle: the metrics row, evaluation, snapshot and checkpoint that fell due
+        (`checkpoints=False`: the caller checkpoints, as a stack of seeds does together)."""
+        c, every, due = self.counters, self._every, self._due
+        if c.step >= due["log"]:
+            self._log_metrics()
+            due["log"] = (c.step // every["log"] + 1) * every["log"]
+        if c.step >= due["eval"] and self.config.eval_every:
+            self._evaluate()
+            due["eval"] = (c.step // every["eval"] + 1) * every["eval"]
+        if c.step >= due["save"]:
+            self._save_snapshot()
+            due["save"] = (c.step // every["save"] + 1) * every["save"]
+        if checkpoints and c.step >= due["checkpoint"]:
+            self._checkpoint()
+            due["checkpoint"] = (c.step // every["checkpoint"] + 1) * every["checkpoint"]
+
+    def finish(self, ended: tuple[int, str] | None = None) -> int:
+        """End the run: stopped mid-run (`ended`: exit status and message), a checkpoint;
+        complete, the last snapshot, a checkpoint, `summary.json` and the learning curve."""
+        c, config = self.counters, self.config
+        c.wall_time = time.perf_counter() - self._wall_start
         if ended is not None:
             self._checkpoint()
             self._close_logs()
