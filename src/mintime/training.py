@@ -146,8 +146,9 @@ def load_policy(path: str | None) -> Any:
     return load(Path(path))
 
 
-def check_task(config: TrainConfig) -> None:
-    """Raise UserError now if the run's task cannot be built (before any file is written)."""
+def check_task(config: TrainConfig, stacked: bool = False) -> None:
+    """Raise UserError now if the run's task cannot be built (before any file is written);
+    `stacked`: nor its learner as a stack of seeds."""
     import numpy as np
     import torch
 
@@ -161,6 +162,11 @@ def check_task(config: TrainConfig) -> None:
         return
     env = make(config.env, formulation=config.formulation, **options)
     # The networks must fit the observations (a pixel encoder needs a large enough image).
+    if stacked:
+        from mintime.learner import StackedLearner
+
+        StackedLearner(config.replace(buffer_size=min(config.buffer_size, 1000)), [0, 1],
+                       env.observation_space, env.action_space, torch.device("cpu"))
     Learner(config, env.observation_space, env.action_space, torch.device("cpu"),
             buffer_size=min(config.buffer_size, 1000))
     if config.curriculum:
@@ -261,7 +267,7 @@ def check_stackable(config: TrainConfig) -> None:
 
 def _new_stack(config: TrainConfig, members: list[tuple[int, Path]], quiet: bool,
                own_process: bool) -> dict[int, int]:
-    check_task(config)  # before any directory is made
+    check_task(config, stacked=True)  # before any directory is made
     from mintime.loops.stacked import write_stack_files
 
     paths = [p for _, p in members]

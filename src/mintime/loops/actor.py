@@ -132,7 +132,7 @@ class ActorLoop:
             with stop_signals(on_signal):
                 while c.step < config.steps and self._stop_signal is None:
                     try:
-                        self._cycle()
+                        self.cycle()
                     except RobotSafetyStop as stop:  # the robot is stopped: save and end
                         ended = (SAFETY_STOP_STATUS,
                                  f"mintime train: {stop} at step {c.step:,}; checkpoint saved. "
@@ -177,7 +177,7 @@ class ActorLoop:
                 self._apply_curriculum()
                 self.obs, _ = self.env.reset(options={"keep_goal": True})
         except RobotSafetyStop as stop:  # nothing new happened: the last checkpoint stands
-            self._close_logs()
+            self.close_logs()
             print(f"mintime train: {stop} before the first step; fix it, then start again "
                   f"(or --resume {self.run.path})", file=sys.stderr)
             return SAFETY_STOP_STATUS
@@ -203,7 +203,7 @@ class ActorLoop:
             self._save_snapshot()
             due["save"] = (c.step // every["save"] + 1) * every["save"]
         if checkpoints and c.step >= due["checkpoint"]:
-            self._checkpoint()
+            self.checkpoint()
             due["checkpoint"] = (c.step // every["checkpoint"] + 1) * every["checkpoint"]
 
     def finish(self, ended: tuple[int, str] | None = None) -> int:
@@ -212,14 +212,14 @@ class ActorLoop:
         c, config = self.counters, self.config
         c.wall_time = time.perf_counter() - self._wall_start
         if ended is not None:
-            self._checkpoint()
-            self._close_logs()
+            self.checkpoint()
+            self.close_logs()
             print(ended[1], file=sys.stderr)
             return ended[0]
         if self.run.snapshot_steps()[-1:] != [c.step]:
             self._save_snapshot()
-        self._checkpoint()
-        self._close_logs()
+        self.checkpoint()
+        self.close_logs()
         self.learner.finish()  # (remote-local: the learner persists everything sent)
         self.run.write_json("summary.json", self.summary())
         from mintime.plots import learning_curve
@@ -228,8 +228,15 @@ class ActorLoop:
                        f"{config.env} ({config.formulation}), seed {config.seed}")
         return 0
 
+    def stop_without_saving(self, summary: dict[str, Any]) -> None:
+        """End the run here without a checkpoint (its last good one is kept): the logs closed
+        and `summary.json` with `summary` added (a stacked seed that diverged)."""
+        self.counters.wall_time = self._wall_time()
+        self.close_logs()
+        self.run.write_json("summary.json", {**self.summary(), **summary})
+
     # -- one control cycle -------------------------------------------------------------------
-    def _cycle(self) -> None:
+    def cycle(self) -> None:
         c, pacer = self.counters, self.pacer
         if pacer is not None:
             tick = pacer.next_tick()
@@ -293,7 +300,7 @@ class ActorLoop:
         self.recent.extend(state["recent"])
         self.goal_parameter = state.get("goal_parameter")
 
-    def _checkpoint(self) -> None:
+    def checkpoint(self) -> None:
         if not self.learner.persists:
             return
         self.counters.wall_time = self._wall_time()
@@ -326,7 +333,7 @@ class ActorLoop:
         self.tensorboard = SummaryWriter(
             str(self.run.path / "tb"), purge_step=None if offsets is None else self.counters.step)
 
-    def _close_logs(self) -> None:
+    def close_logs(self) -> None:
         self.episodes_log.close()
         self.metrics_log.close()
         if self.eval_log:

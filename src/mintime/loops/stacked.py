@@ -225,7 +225,7 @@ class StackedRun:
         actions = self.learner.agent.act(obs)
         for k in active:
             lanes[k].learner.action = actions[k]
-            lanes[k]._cycle()
+            lanes[k].cycle()
 
     def _update(self, active: list[int]) -> dict[int, str]:
         """The N transitions into the buffer (a stopped lane's slots get zeros: its buffer is
@@ -254,9 +254,7 @@ class StackedRun:
         lane = self.lanes[k]
         message = str(divergence(what, lane.counters.step, self.learner.updates,
                                  lane.run.checkpoints))
-        lane.counters.wall_time = time.perf_counter() - lane._wall_start
-        lane._close_logs()
-        lane.run.write_json("summary.json", {**lane.summary(), "diverged": message})
+        lane.stop_without_saving({"diverged": message})
         self.stopped[str(self.seeds[k])] = f"diverged: {message}"
         print(f"seed {self.seeds[k]}: {message}", file=sys.stderr)
         self.write_stack()
@@ -266,7 +264,7 @@ class StackedRun:
     def checkpoint(self, active: list[int]) -> None:
         """Every running lane's checkpoint, then the record of which belong together."""
         for k in active:
-            self.lanes[k]._checkpoint()
+            self.lanes[k].checkpoint()
         self._record_checkpoint(active)
         self.write_stack()
 
