@@ -22,13 +22,11 @@ A non-finite loss ends a run the same way in every mode: :meth:`Learner.update` 
 :class:`mintime.errors.TrainingDiverged` naming the step and the update, before anything of
 that update is persisted, so the last good checkpoint is kept (exit status 1).
 
-Stacked seeds (the next step): a learner of N seeds keeps this interface with a leading seed
-axis inside. `make_agent` builds one agent whose networks are stacks of N (they already are
-stacks of 2 for the twin critics); `make_buffer` one buffer whose arrays have a leading axis
-of N; `add` takes N transitions at once and `received` becomes an array of N counts, so each
-seed's schedule counts its own steps (`updates_owed` / `updates_allowed` then return the
-updates every seed is owed: they advance together, one batched update each); the metric sums
-gain the seed axis, and `update` reports which seeds diverged.
+Stacked seeds: `StackedLearner` is the learners of N seeds of one run as one stack (one agent
+whose networks carry a leading seed axis, one buffer with the same axis, the sync schedule of
+`updates_owed`, per-seed metric sums; `update` reports which seeds diverged). Seed k's part
+converts to and from an ordinary `Learner.state_dict`, so each seed's checkpoint is an
+ordinary run's (`mintime.loops.stacked`).
 """
 
 from __future__ import annotations

@@ -22,9 +22,10 @@ draw what that env's resets draw, and its steps follow the same physics, bit for
   of the robot arm tasks and sim-visual-reacher), else None: what `GuidingReward.reward` takes
   as ``info["guiding_reward"]``.
 
-Stacked seeds (the next step): a lane is already one seeded env with its own reset stream and
-its own goal, and lanes reset independently, at their own times; N seeds x E episodes are
-N * E lanes, so a leading seed axis is a reshape of the lane axis.
+Stacked seeds: training lanes (`mintime.loops.stacked`) are N ordinary envs for now, since
+each seed's checkpoint holds its env's state in the single env's format. A lane here is
+already one seeded env with its own reset stream and goal, resetting at its own times, so
+N seeds x E episodes are N * E lanes when the training lanes move onto this engine.
 """
 
 from __future__ import annotations

@@ -18,15 +18,13 @@ Pitfalls the buffers are shaped around (DESIGN.md, "Known pitfalls"):
 * Resume must restore the contents *and* the sampling generator, otherwise the resumed run draws
   other batches than the uninterrupted one: ``state_dict`` holds both.
 
-Stacked seeds (the next step, not built here): N seeds' buffers become one buffer whose arrays
-carry a leading seed axis, ``(N, capacity, ...)``. ``add`` takes ``(N, ...)`` transitions (the N
-envs step together); ``sample`` makes :func:`~mintime.replay.protocol.draw_offsets` once per seed
-from that seed's own generator (so each seed draws exactly what its single buffer draws) and
-gathers ``(N, B, ...)`` with ``np.take_along_axis``; ``state_dict`` holds the N generator states.
-The flat buffer's write position and size stay shared scalars (the envs step in lockstep); the
-frame buffer's (``head``, ``size``, frame numbers) become per-seed arrays, since whether a frame
-is shared depends on each seed's content. Nothing in the protocol needs to change: a batch's
-tensors get the leading axis, which the agents' stacked networks already have.
+Stacked seeds: ``ReplayBuffer(seed=[s_1, ..., s_N])`` is N flat buffers as one, every array
+with a leading seed axis ``(N, capacity, ...)``. ``add`` takes ``(N, ...)`` transitions (the N
+envs step in lockstep, so the write position and size are shared); ``sample`` makes
+:func:`~mintime.replay.protocol.draw_offsets` once per seed from that seed's own generator (so
+each seed draws exactly what its single buffer draws) and gathers ``(N, B, ...)``;
+``seed_state_dict(k)`` is an ordinary buffer's state. The frame buffer is not stacked (pixel
+tasks train one seed per process).
 """
 
 from mintime.replay.flat import ReplayBuffer
