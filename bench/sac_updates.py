@@ -2,6 +2,8 @@
 
     python bench/sac_updates.py [--updates 2000] [--threads N] [--rounds 4] [--compile]
                                 [--flush-denormal] [--json PATH]
+    python bench/sac_updates.py --stack 1,4,8 [--updates 300] [--rounds 3] [--threads N]
+                                [--flush-denormal] [--json PATH]
 
 Both agents use Appendix A.1 of the paper: MLPs [512, 512] ReLU, Adam(3e-4, betas (0.9, 0.999))
 for actor, critics and temperature, batch 256, gamma 0.99, tau 0.005, initial temperature 0.1,
@@ -27,6 +29,11 @@ handles in microcode.
 
 Also measured: ``act()`` latency for a single observation (the loop calls it every env step),
 next to SB3's ``predict`` (what ``SAC.learn`` calls).
+
+``--stack N,...`` measures stacked seeds instead (no SB3): for each N, seed-updates/s of one
+``SAC(seed=[0..N-1])`` updating on ``(N, 256, ...)`` batches against N ordinary agents updated
+one after another on the same batches (the rows), in alternating rounds, best round counted;
+``--updates`` is the number of stacked updates per side and N (the singles do N times as many).
 """
 
 from __future__ import annotations
@@ -246,6 +253,71 @@ def loop_rates(steps: int, warmup: int = 1000) -> dict[str, float]:
     return {"mintime": ours, "sb3": sb3}
 
 
+def stack_rates(ns: list[int], updates: int, rounds: int):
+    """Seed-updates/s of a stack of N seeds against N single agents, for each N (see --stack);
+    yields one row per N as it is measured."""
+    from mintime.agents.sac import SAC, SACConfig
+    from mintime.replay import Batch
+
+    config = SACConfig(hidden=HIDDEN)
+    for n in ns:
+        g = torch.Generator().manual_seed(n)
+        batches = [
+            Batch(torch.randn(n, BATCH, OBS_DIM, generator=g),
+                  torch.rand(n, BATCH, ACT_DIM, generator=g) * 2 - 1,
+                  -torch.ones(n, BATCH), torch.randn(n, BATCH, OBS_DIM, generator=g),
+                  (torch.rand(n, BATCH, generator=g) < 0.01).float())
+            for _ in range(8)
+        ]
+        rows_of = [[Batch(*(t[k] for t in b)) for b in batches] for k in range(n)]
+        stack = SAC(OBS_DIM, ACT_DIM, config, seed=list(range(n)))
+        singles = [SAC(OBS_DIM, ACT_DIM, config, seed=k) for k in range(n)]
+
+        def stacked(count: int, stack=stack, batches=batches) -> None:
+            for i in range(count):
+                stack.update(batches[i % len(batches)])
+
+        def separate(count: int, singles=singles, rows_of=rows_of) -> None:
+            for i in range(count):
+                for agent, rows_k in zip(singles, rows_of, strict=True):
+                    agent.update(rows_k[i % len(rows_k)])
+
+        stacked(20)  # warm-up: workspaces, first-touch pages
+        separate(20)
+        per_round = max(1, updates // rounds)
+        times: dict[str, list[float]] = {"stack": [], "separate": []}
+        for _ in range(rounds):
+            for name, run in (("stack", stacked), ("separate", separate)):
+                start = time.perf_counter()
+                run(per_round)
+                times[name].append((time.perf_counter() - start) / per_round)
+        best = {k: min(v) for k, v in times.items()}
+        yield {"n": n, "stack_seed_updates_per_s": n / best["stack"],
+               "separate_seed_updates_per_s": n / best["separate"],
+               "speedup": best["separate"] / best["stack"],
+               "stack_ms_per_update": 1e3 * best["stack"],
+               "seconds_per_update": times, "updates_per_round": per_round}
+
+
+def print_stack_rates(ns: list[int], args: argparse.Namespace) -> list[dict[str, Any]]:
+    print(f"torch {torch.__version__}, threads {args.threads}, batch {BATCH}, hidden "
+          f"{list(HIDDEN)}, obs {OBS_DIM}, act {ACT_DIM}, {args.rounds} rounds x "
+          f"{max(1, args.updates // args.rounds)} stacked updates each side"
+          + (", flush-denormal" if args.flush_denormal else ""))
+    print()
+    print("| seeds N | stack: seed-updates/s | N singles in turn: seed-updates/s | speedup |"
+          " stack ms/update |")
+    print("|---------|-----------------------|-----------------------------------|---------|"
+          "-----------------|", flush=True)
+    rows = []
+    for r in stack_rates(ns, args.updates, args.rounds):
+        print(f"| {r['n']:7d} | {r['stack_seed_updates_per_s']:21.1f} | "
+              f"{r['separate_seed_updates_per_s']:33.1f} | {r['speedup']:6.2f}x | "
+              f"{r['stack_ms_per_update']:15.1f} |", flush=True)
+        rows.append(r)
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--updates", type=int, default=2000, help="timed updates per side")
@@ -259,10 +331,20 @@ def main() -> None:
     parser.add_argument("--loop-steps", type=int, default=2000,
                         help="env steps after the 1000 warm-up for the training-loop "
                         "comparison (0 skips it)")
+    parser.add_argument("--stack", default=None, metavar="N,N,...",
+                        help="stacked seeds instead: a stack of N against N single agents")
     args = parser.parse_args()
     if args.flush_denormal:  # before any parallel op, so the worker threads inherit it
         torch.set_flush_denormal(True)
     torch.set_num_threads(args.threads)
+    if args.stack is not None:
+        rows = print_stack_rates([int(n) for n in args.stack.split(",")], args)
+        if args.json is not None:
+            args.json.parent.mkdir(parents=True, exist_ok=True)
+            args.json.write_text(json.dumps({"torch": torch.__version__, "threads": args.threads,
+                                             "flush_denormal": args.flush_denormal,
+                                             "rows": rows}, indent=2) + "\n")
+        return
 
     data = random_transitions(FILL)
     sb3 = make_sb3(data)

@@ -2,10 +2,10 @@
 
 Read top to bottom: config -> networks -> squashed-Gaussian sampling -> the hand-written
 backward pass -> the agent, whose :meth:`SAC.update` is one gradient step in the order critic,
-actor, temperature, target networks. It is one concept in one file (~840 lines, over the
+actor, temperature, target networks. It is one concept in one file (~850 lines, over the
 project's ~500 on purpose; a stack's state conversion is in :mod:`mintime.agents.stack_state`):
-the algorithm readable top to bottom, as CleanRL's, with the
-hand-written backward next to the autograd reference (:meth:`SAC.losses`) it must equal.
+the algorithm readable top to bottom, as CleanRL's, with the hand-written backward next to the
+autograd reference (:meth:`SAC.losses`) it must equal.
 
 What the paper fixes (Appendix A.1/A.2) and this file implements:
 
@@ -40,15 +40,14 @@ And what it adds on purpose:
 * Stacked seeds: ``SAC(..., seed=[s_0, ..., s_{N-1}])`` is N independent agents in one, for
   the paper's many-seed studies. Every tensor of the agent carries a leading *seed axis*: actor
   layers ``(N, in, out)``, critics ``(2N, in, out)`` (rows ``2k, 2k+1`` are seed ``k``'s twin
-  pair), ``log_alpha`` ``(N,)``, one Adam per network over the stacked tensors (Adam is
-  elementwise: exactly N Adams), one update and one act generator per seed. An int seed is a
-  stack of one running the same code; only its interface drops the axis (``act`` on
-  ``(obs_dim,)`` or ``(B, obs_dim)``, 0-d metrics, 0-d ``log_alpha``). No arithmetic mixes
-  seeds (every loss, minimum and mean is per seed), so seed ``k`` of a stack is
-  ``SAC(seed=s_k)``: bit-identical on this machine's kernels (``tests/test_sac_stack.py``,
-  docs/sac.md), and a diverged seed leaves the others untouched.
-  :meth:`SAC.seed_state_dict` / :meth:`SAC.load_seed_state_dicts` convert to and from N
-  ordinary (unstacked) states.
+  pair), ``log_alpha`` ``(N,)``, one Adam per network stepping each seed's rows of the stacked
+  tensors (Adam is elementwise: exactly N Adams), one update and one act generator per seed.
+  An int seed is a stack of one running the same code; only its interface drops the axis
+  (``act`` on ``(obs_dim,)`` or ``(B, obs_dim)``, 0-d metrics, 0-d ``log_alpha``). No
+  arithmetic mixes seeds (every loss, minimum and mean is per seed), so seed ``k`` of a stack
+  is ``SAC(seed=s_k)``: bit-identical on the kernels measured (``tests/test_sac_stack.py``,
+  docs/sac.md), and a diverged seed leaves the others untouched. :meth:`SAC.seed_state_dict`
+  / :meth:`SAC.load_seed_state_dicts` convert to and from N ordinary (unstacked) states.
 """
 
 from __future__ import annotations
@@ -369,8 +368,8 @@ class SAC:
           compiler is needed on CPU; the first update compiles). On CPU it measured no faster
           than the hand-written eager update (docs/sac.md), hence off by default. Not for a
           stack (a ValueError): its per-seed exactness is measured for the eager kernels only.
-        * A stack updates all its seeds together (one shared Adam step count): seeds that have
-          taken different numbers of updates cannot be stacked.
+        * A stack updates all its seeds together. Each seed's Adam keeps its own step count, so
+          seeds saved at different numbers of updates can still be stacked and stay exact.
     """
 
     def __init__(
