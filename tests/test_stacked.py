@@ -174,7 +174,7 @@ def test_a_killed_stack_resumes_exactly_and_a_diverging_seed_stops_alone(runs, t
     for later in run.checkpoint_steps():
         if later > step:
             (run.checkpoints / f"step_{later}.pt").unlink()
-    statuses = train_stacked(CONFIG, SEEDS, group, quiet=True)
+    statuses = train_stacked(CONFIG, SEEDS, group, quiet=False)  # (with its progress bar)
     assert statuses == {0: 0, 1: 1, 2: 0}
     summary = json.loads((group[1] / "summary.json").read_text())
     assert "non-finite critic_loss" in summary["diverged"]

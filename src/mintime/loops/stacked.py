@@ -205,7 +205,7 @@ class StackedRun:
                         due = (env_steps // every + 1) * every
                     if env_steps % 64 == 0:
                         progress.update(min(lanes[k].counters.step for k in active),
-                                        self.stats())
+                                        self.progress_stats(active))
         finally:
             progress.close()
         if active:  # stopped by a signal: every running lane saves a checkpoint
@@ -282,6 +282,16 @@ class StackedRun:
         seed_updates = (self.learner.updates - updates0) * len(self.lanes)
         return {"env_steps_per_second": env_steps / elapsed,
                 "updates_per_second": seed_updates / elapsed, "wall_time": elapsed}
+
+    def progress_stats(self, active: list[int]) -> dict[str, Any]:
+        """The progress bar's line for the group: its episodes, the running seeds' mean recent
+        return and the aggregate env steps per second."""
+        returns = [r for k in active
+                   if (r := self.lanes[k].stats()["return_mean"]) is not None]
+        return {"episodes": sum(lane.counters.episodes for lane in self.lanes),
+                "return_mean": float(np.mean(returns)) if returns else None,
+                "success_rate": None,
+                "steps_per_second": self.stats()["env_steps_per_second"]}
 
     def write_stack(self) -> None:
         """`stack.json` in every member's run directory (atomically)."""
