@@ -43,8 +43,10 @@ optimisers ("% of floor" = measured stacked / floor). Elementwise work is not in
 Profile of a stacked cycle (every stacked row; the timers cost a few perf_counter calls per env
 step): the stack's N envs are N ordinary envs stepped one after another; this script wraps the
 task's env class (``step`` and ``reset``), ``SAC.act`` and ``SAC.update`` with timers and
-reports, over the updating phase (first update to last env step), the share of wall time in
-env stepping, acting, updating, and the rest (the loop: replay, accounting, logs).
+reports, over the updating phase (first update to the last timed call), the share of wall time
+in env stepping, acting, updating, and the rest (the loop: replay, accounting, logs). Nothing is
+synchronised for it (that would change the rate): on CUDA "update" is the kernels' launch and
+the GPU's work shows up where the loop next waits for it (``act`` copies actions back).
 
 Timings are noisy on a shared machine (the background load hits both sides alike, as they run
 one after the other per N): compare the ratio, not the absolute.
@@ -153,10 +155,9 @@ class CycleProfile:
     class attributes, so whatever builds the stack's lanes and agent is timed), counted from
     the first update on."""
 
-    def __init__(self, env_class: type, device: torch.device) -> None:
+    def __init__(self, env_class: type) -> None:
         from mintime.agents.sac import SAC
 
-        self.device = device
         self.patches = [(env_class, "step", "env"), (env_class, "reset", "env"),
                         (SAC, "act", "act"), (SAC, "update", "update")]
         self.originals = [getattr(cls, name) for cls, name, _ in self.patches]
@@ -169,12 +170,9 @@ class CycleProfile:
         @functools.wraps(fn)
         def timed(*args: Any, **kwargs: Any) -> Any:
             if what == "update" and self.start is None:
-                _sync(self.device)
                 self.start = time.perf_counter()
             t0 = time.perf_counter()
             out = fn(*args, **kwargs)
-            if what == "update":
-                _sync(self.device)  # CUDA: the update's kernels, not just their launch
             t1 = time.perf_counter()
             if self.start is not None:
                 self.seconds[what] += t1 - t0
@@ -204,13 +202,12 @@ class CycleProfile:
                 "calls": dict(self.calls)}
 
 
-def run_stacked(config: Any, n: int, root: Path, env_class: type,
-                device: torch.device) -> dict[str, Any]:
+def run_stacked(config: Any, n: int, root: Path, env_class: type) -> dict[str, Any]:
     """Seeds ``0..n-1`` of ``config`` as one stack in this process, its cycle profiled."""
     from mintime.training import train_stacked
 
     dirs = [root / f"seed={k}" for k in range(n)]
-    with CycleProfile(env_class, device) as profile:
+    with CycleProfile(env_class) as profile:
         start = time.perf_counter()
         status = train_stacked(config, list(range(n)), dirs, quiet=True)
         wall = time.perf_counter() - start
@@ -360,7 +357,7 @@ def main(argv: list[str] | None = None) -> None:
             if args.sides in ("both", "stacked"):
                 root = out / f"stacked-N{n}"
                 shutil.rmtree(root, ignore_errors=True)
-                row["stacked"] = run_stacked(config, n, root, env_class, device)
+                row["stacked"] = run_stacked(config, n, root, env_class)
             if args.sides in ("both", "separate") and n <= args.separate_upto:
                 root = out / f"separate-N{n}"
                 shutil.rmtree(root, ignore_errors=True)
