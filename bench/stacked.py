@@ -70,6 +70,7 @@ from typing import Any
 
 import torch
 
+from mintime.agents.sac import SAC  # the class whose act/update the profile times
 from sac_updates import update_flops  # bench/ is this script's folder: the one FLOP count
 
 warnings.filterwarnings("ignore")
@@ -156,8 +157,6 @@ class CycleProfile:
     the first update on."""
 
     def __init__(self, env_class: type) -> None:
-        from mintime.agents.sac import SAC
-
         self.patches = [(env_class, "step", "env"), (env_class, "reset", "env"),
                         (SAC, "act", "act"), (SAC, "update", "update")]
         self.originals = [getattr(cls, name) for cls, name, _ in self.patches]
