@@ -1,6 +1,6 @@
 """Stacked seeds against separate processes: aggregate env steps/s, side by side in one run.
 
-    python bench/stacked.py [--stacks 1,4,8,30] [--steps 400] [--warmup 1000] [--parallel 2]
+    python bench/stacked.py [--stacks 1,4,8,30] [--steps 200] [--warmup 1000] [--parallel 2]
                             [--threads 2] [--device cpu|cuda|auto] [--out DIR] [--json PATH]
     python bench/stacked.py --device cuda            # the GPU rows: N = 1, 8, 30, 90
 
@@ -49,7 +49,12 @@ synchronised for it (that would change the rate): on CUDA "update" is the kernel
 the GPU's work shows up where the loop next waits for it (``act`` copies actions back).
 
 Timings are noisy on a shared machine (the background load hits both sides alike, as they run
-one after the other per N): compare the ratio, not the absolute.
+one after the other per N): compare the ratio, not the absolute. On an *oversubscribed* machine
+(more runnable processes than cores) a torch process with 2 threads can run 5x slower than with
+1: its OpenMP threads spin at every parallel region waiting for a partner that is descheduled.
+``OMP_WAIT_POLICY=PASSIVE`` in the environment (both sides inherit it; the header and the JSON
+say which was used) makes them sleep instead, which is what the measurement on a loaded machine
+needs.
 """
 
 from __future__ import annotations
@@ -80,7 +85,7 @@ warnings.filterwarnings("ignore")
 HIDDEN, BATCH, UPDATE_EVERY, WARMUP = (512, 512), 256, 2, 1000
 ENV, FORMULATION = "reacher-easy", "min-time"
 CPU_STACKS, CUDA_STACKS = (1, 4, 8, 30), (1, 8, 30, 90)
-CPU_STEPS, CUDA_STEPS = 400, 2000  # measured env steps per seed after the warm-up
+CPU_STEPS, CUDA_STEPS = 200, 2000  # measured env steps per seed after the warm-up
 CUDA_SEPARATE_UPTO = 8
 
 
@@ -342,7 +347,8 @@ def main(argv: list[str] | None = None) -> None:
           + f", {args.threads} threads (separate: min(N, {args.parallel}) processes at a time, "
           f"{args.threads} threads over them); {ENV} {FORMULATION}, hidden {list(HIDDEN)}, "
           f"batch {BATCH}, update every {UPDATE_EVERY}; {args.warmup} warm-up + {args.steps} "
-          f"measured env steps per seed", flush=True)
+          f"measured env steps per seed; OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}",
+          flush=True)
     print(f"FLOPs per seed-update {flops / 1e9:.3f} GFLOP (x N per stacked update)", flush=True)
 
     rows = []
@@ -403,6 +409,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.json is not None:
         result = {"torch": torch.__version__, "device": args.device, "threads": args.threads,
                   "parallel": args.parallel,
+                  "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
                   "warmup": args.warmup, "steps": args.steps, "env": ENV,
                   "formulation": FORMULATION, "hidden": list(HIDDEN), "batch": BATCH,
                   "update_every": UPDATE_EVERY, "flops_per_seed_update": flops, "rows": rows}
