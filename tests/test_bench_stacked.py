@@ -28,19 +28,23 @@ def stacked(monkeypatch):
     return module
 
 
-def test_floor_counts_the_updates_products(stacked, monkeypatch):
+@pytest.mark.parametrize("n", [1, 3])
+def test_floor_counts_the_updates_products(stacked, monkeypatch, n):
     """update_flops (the floor's numerator) equals the FLOPs of the batched matrix products one
     SAC.update calls (counted at the torch.bmm / torch.baddbmm calls), at a small size; a wrong
     count would put the floor in the wrong place. (torch's FlopCounterMode would agree, but
     its first use imports torch._dynamo: seconds.)"""
     obs_dim, act_dim, hidden, batch = 6, 2, (32, 32), 16
-    agent = SAC(obs_dim, act_dim, SACConfig(hidden=hidden), seed=0)
-    buffer = ReplayBuffer((obs_dim,), act_dim, 100, seed=0)
+    seed = 0 if n == 1 else list(range(n))  # a single agent, or a stack of n seeds
+    lead = () if n == 1 else (n,)
+    agent = SAC(obs_dim, act_dim, SACConfig(hidden=hidden), seed=seed)
+    buffer = ReplayBuffer((obs_dim,), act_dim, 100, seed=seed)
     rng = np.random.default_rng(0)
     for _ in range(32):
-        buffer.add(rng.standard_normal(obs_dim).astype(np.float32),
-                   rng.uniform(-1, 1, act_dim).astype(np.float32), -1.0,
-                   rng.standard_normal(obs_dim).astype(np.float32), False)
+        buffer.add(rng.standard_normal((*lead, obs_dim)).astype(np.float32),
+                   rng.uniform(-1, 1, (*lead, act_dim)).astype(np.float32),
+                   np.full(lead, -1.0), rng.standard_normal((*lead, obs_dim)).astype(np.float32),
+                   np.zeros(lead, bool))
     sample = buffer.sample(batch)
     agent.update(sample)  # the workspace is allocated here, outside the count
     flops = []
@@ -56,7 +60,7 @@ def test_floor_counts_the_updates_products(stacked, monkeypatch):
     monkeypatch.setattr(torch, "baddbmm", counting(torch.baddbmm, 1))
     agent.update(sample)
     expected = stacked.update_flops(obs=obs_dim, act=act_dim, hidden=hidden, batch=batch)
-    assert sum(flops) == expected["total"]
+    assert sum(flops) == n * expected["total"]
 
 
 def _run_dir(path: Path, rows: list[tuple[int, int, float]], env_steps: int) -> Path:
