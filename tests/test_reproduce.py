@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
@@ -71,10 +72,11 @@ def test_formulations_study_tiny(tmp_path):
 
 
 def test_timeouts_study_tiny(tmp_path):
+    """Batched (`--batched`): each time limit's seeds train as one stack."""
     out = tmp_path / "report"
     assert main(["reproduce", "timeouts", "--scale", "0.005", "--seeds", "2", "--envs",
                  "reacher-easy", "--time-limits", "5,1000", "--workers", "2", "--quiet",
-                 "--out", str(out)]) == 0
+                 "--batched", "--out", str(out)]) == 0
     report = (out / "report.md").read_text()
     hits = read_rows(out / "hits" / "reacher-easy" / "hits.csv")
     assert {(r["time_limit"], r["seed"]) for r in hits} == {
@@ -84,6 +86,14 @@ def test_timeouts_study_tiny(tmp_path):
     config = (out / "runs" / "reacher-easy" / "runs" / "time_limit=5,seed=0" /
               "config.yaml").read_text()
     assert "velocity_tolerance: null" in config and "warmup: 1000" in config
+    for t in (5, 1000):
+        for s in (0, 1):
+            stack = json.loads((out / "runs" / "reacher-easy" / "runs" / f"time_limit={t},seed={s}"
+                                / "stack.json").read_text())
+            assert stack["seeds"] == [0, 1]
+    assert {r["stack"] for r in read_rows(out / "runs" / "reacher-easy" / "sweep.csv")} == {
+        "time_limit=5,seed=0-1", "time_limit=1000,seed=0-1"}
+    assert "--batched" in report
     assert "| reacher-easy | 1,000 | 5 |" in report and (out / "figures" / "hits.png").is_file()
     # the goal condition, named, and that it is the paper's released code's variant
     assert (f"Goal condition on reacher-easy: "
@@ -123,6 +133,10 @@ def test_the_diagnostic_measures_the_task_the_runs_train_on():
     (["formulations", "--envs", "ball-in-cup"], "--envs"),
     (["formulations", "--time-limits", "5"], "--time-limits"),
     (["hits", "--time-limits", "5,x"], "--time-limits"),
+    (["hits", "--batched"], "--batched"),
+    (["formulations", "--max-stack", "4"], "--max-stack is for --batched"),
+    (["timeouts", "--batched", "--max-stack", "0"], "--max-stack must be a positive integer"),
+    (["timeouts", "--batched", "--device", "gpu"], "--device must be cpu, cuda, cuda:N or auto"),
 ])
 def test_bad_input_exit_2(tmp_path, capsys, args, message):
     assert main(["reproduce", *args, "--out", str(tmp_path / "r")]) == 2

@@ -1,5 +1,6 @@
 """`mintime sweep`: expansion and validation, a local sweep, resume after SIGINT, a failed run
-among good ones, and a Ray sweep. The sweeps train for real, tiny runs on dot-reacher."""
+among good ones, a Ray sweep, and `--batched` (the stacks' plan, their worker, a batched sweep
+against the same seeds trained alone). The sweeps train for real, tiny runs on dot-reacher."""
 
 from __future__ import annotations
 
@@ -14,8 +15,28 @@ import yaml
 from mintime.cli import main
 from mintime.config import TrainConfig, dump_config, load_config
 from mintime.errors import UserError
-from mintime.sweep import expand, load_sweep, read_index, run_sweep
-from tests.helpers import one_line_error, read_rows, spawn, tree_digest, wait_for
+from mintime.sweep import (
+    OnDisk,
+    SweepRun,
+    expand,
+    format_table,
+    load_sweep,
+    plan_units,
+    read_index,
+    run_stack,
+    run_sweep,
+)
+from mintime.sweep import worker as sweep_worker
+from mintime.sweep.backends import ray_resources
+from tests.helpers import (
+    finish,
+    one_line_error,
+    read_rows,
+    spawn,
+    tree_digest,
+    wait_for,
+    without_clock,
+)
 
 # Tiny runs: a few hundred steps, small networks, a large goal region (many task episodes).
 BASE = {"env": "dot-reacher-easy", "env_kwargs": {"pos_tolerance": 0.5, "vel_tolerance": 0.3},
@@ -122,6 +143,10 @@ def test_bad_sweep_files_are_one_line_and_exit_2(tmp_path, capsys, text, message
         (["--workers", "two"], "--workers must be a positive integer"),
         (["--backend", "slurm"], "unknown backend 'slurm'"),
         (["--address", "auto"], "--backend ray"),
+        (["--batched", "--max-stack", "0"], "--max-stack must be a positive integer"),
+        (["--batched", "--max-stack", "x"], "--max-stack must be a positive integer"),
+        (["--max-stack", "2"], "--max-stack is for --batched"),
+        (["--device", "tpu"], "--device must be cpu, cuda, cuda:N or auto"),
     ],
 )
 def test_bad_flags_are_one_line_and_exit_2(tmp_path, capsys, args, message):
@@ -285,3 +310,188 @@ def test_ray_backend_runs_a_sweep_on_a_local_ray_instance(tmp_path):
     pids = {re.search(r"\(pid (\d+)\)", (out / "logs" / f"seed={s}.log").read_text()).group(1)
             for s in (0, 1)}
     assert str(process.pid) not in pids
+
+
+# -- --batched: the plan ------------------------------------------------------------------
+def _runs(grid: dict, **base) -> list[SweepRun]:
+    return expand({"base": {**BASE, **base}, "grid": grid})
+
+
+def _plan(runs, disk=None, batched=True, max_stack=None, refusal=lambda config: None):
+    disk = {r.name: OnDisk("new") for r in runs} | (disk or {})
+    units, warnings = plan_units(runs, disk, batched, max_stack, refusal)
+    return [(u.name, u.seeds, u.stacked) for u in units], warnings
+
+
+def test_thirty_seeds_with_max_stack_8_are_stacks_of_8_8_8_6_in_seed_order():
+    runs = _runs({"seed": list(range(29, -1, -1))})  # the grid lists them backwards
+    units, warnings = _plan(runs, max_stack=8)
+    assert units == [("seed=0-7", tuple(range(8)), True), ("seed=8-15", tuple(range(8, 16)), True),
+                     ("seed=16-23", tuple(range(16, 24)), True),
+                     ("seed=24-29", tuple(range(24, 30)), True)] and warnings == []
+    assert _plan(runs)[0] == [("seed=0-29", tuple(range(30)), True)]  # default: all of a group
+    assert _plan(runs) == _plan(runs)  # the same sweep, the same stacks
+
+
+def test_runs_that_differ_only_in_seed_form_a_group_in_grid_order():
+    runs = _runs({"time_limit": [20, 40], "seed": [0, 2, 5], "formulation": ["min-time",
+                                                                             "guiding"]})
+    units, _ = _plan(runs)
+    assert units == [
+        ("time_limit=20,seed=0+2+5,formulation=min-time", (0, 2, 5), True),
+        ("seed=0+2+5,formulation=guiding", (0, 2, 5), True),  # guiding ignores time_limit
+        ("time_limit=40,seed=0+2+5,formulation=min-time", (0, 2, 5), True)]
+    # without --batched every run is its own unit, in grid order
+    assert _plan(runs, batched=False)[0] == [(r.name, (r.config.seed,), False) for r in runs]
+
+
+def test_a_rerun_keeps_recorded_stacks_resumes_old_runs_alone_and_skips_done_ones():
+    runs = _runs({"seed": list(range(8))})
+    names = [r.name for r in runs]
+    group = tuple(names[2:5])  # an earlier --batched sweep's stack.json: seeds 2-4
+    disk = {names[0]: OnDisk("done"),  # finished: in no unit
+            names[1]: OnDisk("partial"),  # interrupted, without --batched: alone
+            **{n: OnDisk("partial", group) for n in group},
+            names[5]: OnDisk("done", group=tuple(names[5:7])),  # a finished stack's member
+            names[6]: OnDisk("partial", tuple(names[5:7]))}  # ...whose other one is not
+    units, _ = _plan(runs, disk, max_stack=2)
+    assert units == [("seed=1", (1,), False),
+                     ("seed=2-4", (2, 3, 4), True),  # as recorded, whatever max_stack says
+                     ("seed=5-6", (5, 6), True),  # the group resumes (train_stacked skips 5)
+                     ("seed=7", (7,), True)]
+    # without --batched the recorded groups still resume as groups
+    assert _plan(runs, disk, batched=False)[0] == [
+        ("seed=1", (1,), False), ("seed=2-4", (2, 3, 4), True), ("seed=5-6", (5, 6), True),
+        ("seed=7", (7,), False)]
+    # the stacks of a group are the same when some of its stacks started before
+    fresh = _runs({"seed": list(range(10))})
+    first, _ = _plan(fresh, max_stack=4)
+    started = {n: OnDisk("partial", tuple(n for n in (r.name for r in fresh[4:8])))
+               for n in (r.name for r in fresh[4:8])}
+    assert _plan(fresh, started, max_stack=4)[0] == first
+
+
+def test_runs_that_cannot_be_stacked_train_alone_with_one_warning_line():
+    runs = _runs({"time_limit": [20, 40], "seed": [0, 1]})
+    units, warnings = _plan(runs, refusal=lambda c: "mode async" if c.time_limit == 40 else None)
+    assert units == [("time_limit=20,seed=0-1", (0, 1), True),
+                     ("time_limit=40,seed=0", (0,), False), ("time_limit=40,seed=1", (1,), False)]
+    assert warnings == ["time_limit=40,seed=0-1: cannot be stacked (mode async); trained one "
+                        "run at a time"]
+    assert sweep_worker.stack_refusal(runs[0].config.replace(mode="async")).startswith(
+        "mode async")
+    assert sweep_worker.stack_refusal(runs[0].config) is None
+    assert "pixel task" in sweep_worker.stack_refusal(
+        TrainConfig(env="visual-reacher-easy", formulation="guiding"))
+
+
+def test_ray_places_a_stack_on_cuda_on_one_gpu():
+    task = {"name": "seed=0-1", "config": TrainConfig(device="cuda").to_dict(),
+            "members": [{"name": "seed=0"}, {"name": "seed=1"}]}
+    assert ray_resources(task) == {"num_cpus": 1, "num_gpus": 1}
+    assert ray_resources({**task, "config": TrainConfig(device="cpu").to_dict()}) == {
+        "num_cpus": 1}
+    assert ray_resources({"name": "seed=0", "config": task["config"]}) == {"num_cpus": 1}
+
+
+def test_a_stack_that_raises_fails_its_unfinished_seeds_and_a_diverged_seed_fails_alone(
+        tmp_path, monkeypatch):
+    runs = _runs({"seed": [0, 1, 2]}, threads=1)
+    members = [{"name": r.name, "run_dir": str(tmp_path / r.name), "seed": r.config.seed}
+               for r in runs]
+    task = {"name": "seed=0-2", "log": str(tmp_path / "stack.log"),
+            "config": runs[0].config.to_dict(), "members": members}
+
+    class Broken:
+        @staticmethod
+        def train_stacked(config, seeds, run_dirs, quiet=False, own_process=True):
+            (Path(run_dirs[0]) / "summary.json").write_text(
+                json.dumps({"diverged": "non-finite critic loss at step 120"}))
+            if len(seeds) == 3:
+                raise RuntimeError("CUDA error: out of memory")
+            return {0: 1, 1: 0, 2: 0}
+
+    for m in members:
+        Path(m["run_dir"]).mkdir()
+    monkeypatch.setattr(sweep_worker, "trainer", lambda: Broken)
+    monkeypatch.setattr(sweep_worker, "run_state", lambda path, config: "new")
+    result = run_stack(task)["runs"]
+    assert result["seed=0"]["status"] == "failed"
+    assert result["seed=0"]["error"] == "diverged: non-finite critic loss at step 120"
+    for name in ("seed=1", "seed=2"):
+        assert result[name]["status"] == "failed"
+        assert result[name]["error"] == "RuntimeError: CUDA error: out of memory"
+    assert "RuntimeError: CUDA error: out of memory" in result["seed=1"]["traceback"]
+    # returned normally: the diverged seed fails alone, the others stopped by a signal
+    result = run_stack({**task, "members": members[:2]})["runs"]
+    assert result["seed=0"]["status"] == "failed"
+    assert result["seed=1"] == {"status": "interrupted", "error": None, "traceback": None}
+
+
+# -- --batched: a real sweep ---------------------------------------------------------------
+BATCHED = {"time_limit": [20, 40], "seed": [0, 1]}
+
+
+@pytest.fixture(scope="module")
+def batched_sweep(local_sweep, tmp_path_factory):
+    """Two stacks of seeds 0 and 1 (time limits 20 and 40), on CPU; beside them, seed 1 at
+    time limit 40 trained alone by an ordinary sweep (seed 0 of each: `local_sweep`'s)."""
+    root = tmp_path_factory.mktemp("batched")
+    alone = spawn("sweep", str(write_spec(root / "alone.yaml", {"time_limit": [40],
+                                                                "seed": [1]})),
+                  "--out", str(root / "alone"), "--device", "cpu", "--workers", "1", "--quiet")
+    out = root / "out"
+    result = run_sweep({"base": BASE, "grid": BATCHED}, out, workers=2, quiet=True,
+                       batched=True, device="cpu")
+    code, stderr = finish(alone, timeout=600)
+    assert code == 0, stderr
+    return out, result, root / "alone" / "runs" / "time_limit=40,seed=1"
+
+
+def test_batched_sweep_trains_stacks_into_ordinary_run_directories(batched_sweep):
+    out, result, _ = batched_sweep
+    expected = expand({"base": {**BASE, "device": "cpu"}, "grid": BATCHED})
+    assert [(r.name, r.status, r.stack) for r in result.runs] == [
+        (f"time_limit={t},seed={s}", "done", f"time_limit={t},seed=0-1")
+        for t in (20, 40) for s in (0, 1)] and result.exit_status() == 0
+    for run, want in zip(result.runs, expected, strict=True):
+        assert load_config(run.run_dir / "config.yaml") == want.config  # device: cpu
+        assert json.loads((run.run_dir / "summary.json").read_text())["step"] >= 300
+        stack = json.loads((run.run_dir / "stack.json").read_text())
+        t = want.config.time_limit
+        assert stack["seeds"] == [0, 1] and stack["stack"] == 2 and stack["device"] == "cpu"
+        assert [Path(p).name for p in stack["run_dirs"]] == [
+            f"time_limit={t},seed=0", f"time_limit={t},seed=1"]
+        assert (out / "logs" / f"time_limit={t},seed=0-1.log").is_file()
+    assert {row["stack"] for row in read_index(out)} == {"time_limit=20,seed=0-1",
+                                                         "time_limit=40,seed=0-1"}
+    table = format_table(result)
+    assert re.search(r"time_limit=20,seed=0-1\s+stack of 2 seeds \(0-1\): done in [\d,]+ s, "
+                     r"[\d,]+ env steps/s", table), table
+
+
+def test_each_seed_of_a_stack_learns_exactly_as_it_does_alone(local_sweep, batched_sweep):
+    """The issue's promise: seed k of a stack is the ordinary run with seed k."""
+    single, _ = local_sweep
+    out, _, alone = batched_sweep
+    pairs = [(out / "runs" / "time_limit=20,seed=0", single / "runs" /
+              "formulation=min-time,time_limit=20"),
+             (out / "runs" / "time_limit=40,seed=0", single / "runs" /
+              "formulation=min-time,time_limit=40"),
+             (out / "runs" / "time_limit=40,seed=1", alone)]
+    for stacked, ordinary in pairs:
+        rows = read_rows(stacked / "episodes.csv")
+        assert len(rows) > 5
+        assert without_clock(rows) == without_clock(read_rows(ordinary / "episodes.csv"))
+
+
+def test_rerun_of_a_batched_sweep_skips_every_run(batched_sweep, capsys):
+    out, _, _ = batched_sweep
+    before = tree_digest(out / "runs")
+    spec = write_spec(out.parent / "again.yaml", BATCHED)
+    assert sweep(str(spec), "--out", str(out), "--batched", "--device", "cpu", "--quiet") == 0
+    assert "4 runs: 4 skipped" in capsys.readouterr().out
+    assert tree_digest(out / "runs") == before
+    # the device is part of each run's config: another --device is another sweep
+    assert sweep(str(spec), "--out", str(out), "--batched", "--quiet") == 2
+    assert "differs in device only: rerun with --device cpu" in one_line_error(capsys)

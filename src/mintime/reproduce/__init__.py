@@ -1,7 +1,8 @@
 """`mintime reproduce`: the paper's simulation studies, one command each.
 
     mintime reproduce formulations|timeouts|hits [--scale 0.1] [--seeds N]
-                      [--backend local|ray] [--workers N] [--address ADDR] --out reports/NAME
+                      [--backend local|ray] [--workers N] [--address ADDR]
+                      [--batched] [--max-stack N] [--device cpu|cuda|auto] --out reports/NAME
 
 - formulations (Sec. 4): SAC with the guiding, contact and minimum-time formulations on
   reacher-easy and reacher-hard. Learning curves; the final policies' steps to goal and steps on
@@ -15,7 +16,8 @@
 - hits (Sec. 5): the hit histograms of the three tasks.
 
 Each study trains through `mintime.sweep` (one sweep per task under `OUT/runs/ENV/`, so a rerun
-of the same command resumes it: finished runs are skipped, interrupted ones resumed), evaluates
+of the same command resumes it: finished runs are skipped, interrupted ones resumed; with
+`--batched` each curve's seeds train as one stacked learner), evaluates
 through `mintime.evaluate`, counts hits through `mintime.hits`, draws through `mintime.plots`
 (figures in `OUT/figures/`, each with its numbers in a CSV beside it) and writes `OUT/report.md`
 with the tables: numbers, seeds, steps, wall time, and which defaults are the paper's and which

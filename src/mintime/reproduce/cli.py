@@ -18,6 +18,8 @@ from mintime.reproduce.settings import (
     Settings,
 )
 from mintime.reproduce.studies import reproduce
+from mintime.sweep.command import add_stack_arguments, positive
+from mintime.sweep.scheduler import check_device
 from mintime.values import number, parse_integer
 
 
@@ -37,6 +39,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", help="runs at once (default: all cores)")
     parser.add_argument("--address", help="a Ray cluster (--backend ray): auto or HOST:PORT")
     parser.add_argument("--quiet", action="store_true")
+    add_stack_arguments(parser)  # the sweep's --batched, --max-stack, --device
 
 
 def command(args: argparse.Namespace) -> int:
@@ -50,9 +53,15 @@ def command(args: argparse.Namespace) -> int:
         final_steps=parse_integer("--final-steps", args.final_steps, 1),
         backend=args.backend, workers=parse_integer("--workers", args.workers, 1)
         if args.workers else None, address=args.address, quiet=args.quiet,
-        command=_command_line(args))
+        batched=args.batched, max_stack=positive("--max-stack", args.max_stack),
+        device=check_device(args.device), command=_command_line(args))
     if args.time_limits and args.study == "formulations":
         raise UserError("--time-limits is for the timeouts and hits studies")
+    if args.study == "hits" and (args.batched or args.max_stack or args.device):
+        raise UserError("--batched, --max-stack and --device are for the formulations and "
+                        "timeouts studies (hits trains nothing)")
+    if args.max_stack and not args.batched:
+        raise UserError("--max-stack is for --batched")
     if settings.out.exists() and not settings.out.is_dir():
         raise UserError(f"--out {settings.out} exists and is not a directory")
     try:
@@ -66,12 +75,14 @@ def _command_line(args: argparse.Namespace) -> str:
     """The command as typed, from the parsed flags (defaults left out)."""
     parts = ["mintime reproduce", args.study]
     for flag in ("scale", "seeds", "envs", "time_limits", "final_episodes", "final_steps",
-                 "backend", "workers", "address"):
+                 "backend", "workers", "address", "max_stack", "device"):
         value = getattr(args, flag)
         default = {"scale": "1", "seeds": str(SEEDS), "final_episodes": str(FINAL_EPISODES),
                    "final_steps": str(FINAL_STEPS), "backend": "local"}.get(flag)
         if value is not None and value != default:
             parts.append(f"--{flag.replace('_', '-')} {value}")
+    if args.batched:
+        parts.append("--batched")
     return " ".join([*parts, "--out", args.out])
 
 

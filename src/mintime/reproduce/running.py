@@ -23,7 +23,9 @@ def sweep_task(settings: Settings, env: str, base: dict[str, Any], grid: dict[st
 
     result = run_sweep({"base": {"env": env, **base}, "grid": grid},
                        settings.out / "runs" / env, backend=settings.backend,
-                       workers=settings.workers, address=settings.address, quiet=settings.quiet)
+                       workers=settings.workers, address=settings.address, quiet=settings.quiet,
+                       batched=settings.batched, max_stack=settings.max_stack,
+                       device=settings.device)
     if result.stopped_by is not None:
         raise KeyboardInterrupt(result.stopped_by)
     done = [r.run_dir for r in result.runs if r.status in ("done", "resumed", "skipped")]

@@ -38,7 +38,8 @@ FINAL_ACTIONS = ("sampled", "deterministic")
 @dataclass
 class Settings:
     """One invocation of a study: which study, its sizes (`--scale`, `--seeds`, ...), where
-    it goes and how its runs are scheduled (`--backend`, `--workers`, `--address`)."""
+    it goes and how its runs are scheduled (`--backend`, `--workers`, `--address`;
+    `--batched`, `--max-stack`, `--device`: the sweep's)."""
 
     study: str
     out: Path
@@ -51,6 +52,10 @@ class Settings:
     backend: str = "local"
     workers: int | None = None
     address: str | None = None
+    #: The seeds of a curve trained as one stacked learner (`mintime sweep --batched`).
+    batched: bool = False
+    max_stack: int | None = None
+    device: str | None = None
     quiet: bool = False
     command: str = ""
 

@@ -9,9 +9,11 @@ every combination of grid values, in grid order, is one run::
 The package, one concept a module:
 
 - `spec`: the grid spec (`SweepSpec`, `load_sweep`, `as_spec`, `expand` into named `SweepRun`s);
-- `worker`: one run in a worker process (`run_one`: train, resume or skip it), and the one
-  place the sweep reaches the trainer (`worker.trainer`);
-- `backends`: where runs execute (a `spawn`ed process per run, or a Ray task per run);
+- `stacking`: `--batched`, which runs train together as one stack of seeds (`plan_units`);
+- `worker`: one unit in a worker process (`run_task`: `run_one` trains, resumes or skips a
+  run, `run_stack` a stack of seeds), and the one place the sweep reaches the trainer
+  (`worker.trainer`);
+- `backends`: where units execute (a `spawn`ed process per unit, or a Ray task per unit);
 - `scheduler`: which runs to start, skip or resume, `workers` at a time, stopping on SIGINT /
   SIGTERM, and the sweep directory (`sweep.yaml`, `sweep.csv`, `runs/`, `logs/`, `errors/`);
 - `command`: the CLI command (`add_arguments`, `command`, `format_table`).
@@ -26,15 +28,18 @@ from mintime.sweep.scheduler import (
     INDEX_COLUMNS,
     STATUSES,
     RunResult,
+    StackResult,
     SweepResult,
     read_index,
     run_sweep,
 )
 from mintime.sweep.spec import SweepRun, SweepSpec, as_spec, expand, load_sweep
-from mintime.sweep.worker import run_one
+from mintime.sweep.stacking import OnDisk, Unit, plan_units
+from mintime.sweep.worker import run_one, run_stack, run_task
 
 __all__ = [
-    "BACKENDS", "FINISHED", "INDEX_COLUMNS", "STATUSES", "RunResult", "SweepResult", "SweepRun",
-    "SweepSpec", "add_arguments", "as_spec", "command", "expand", "format_table", "load_sweep",
-    "read_index", "run_one", "run_sweep",
+    "BACKENDS", "FINISHED", "INDEX_COLUMNS", "STATUSES", "OnDisk", "RunResult", "StackResult",
+    "SweepResult", "SweepRun", "SweepSpec", "Unit", "add_arguments", "as_spec", "command",
+    "expand", "format_table", "load_sweep", "plan_units", "read_index", "run_one", "run_stack",
+    "run_sweep", "run_task",
 ]

@@ -1,9 +1,10 @@
-"""Where a sweep's runs execute: a fresh `spawn`ed process per run on this machine (`local`),
-or a Ray task per run on a local Ray instance or a cluster (`ray`).
+"""Where a sweep's units (a run, or with `--batched` a stack of seeds) execute: a fresh
+`spawn`ed process per unit on this machine (`local`), or a Ray task per unit on a local Ray
+instance or a cluster (`ray`; a stack on CUDA asks for one GPU: `ray_resources`).
 
-A backend starts runs (`start(task)`, the task `worker.run_one` takes), reports the ones that
+A backend starts units (`start(task)`, the task `worker.run_task` takes), reports the ones that
 ended (`wait(timeout)`: name and result, None for one the sweep stopped), stops them (`stop`:
-gently, they checkpoint; or by force) and cleans up (`close`). `limit` is how many runs it
+gently, they checkpoint; or by force) and cleans up (`close`). `limit` is how many units it
 keeps going at once.
 """
 
@@ -18,7 +19,7 @@ from typing import Any, Protocol
 
 from mintime.errors import UserError
 from mintime.runtime import one_line
-from mintime.sweep.worker import run_one
+from mintime.sweep.worker import run_task
 
 BACKENDS = ("local", "ray")
 
@@ -37,9 +38,19 @@ class Backend(Protocol):
     def close(self) -> None: ...
 
 
-def make_backend(name: str, workers: int | None, address: str | None) -> Backend:
-    """The backend `name` ("local" or "ray"); Ray is started (or found missing) here."""
-    return RayBackend(workers, address) if name == "ray" else LocalBackend(workers)
+def make_backend(name: str, workers: int | None, address: str | None,
+                 gpus: bool = False) -> Backend:
+    """The backend `name` ("local" or "ray"); Ray is started (or found missing) here. `gpus`:
+    some task asks for a GPU (`ray_resources`), so a Ray cluster must have one."""
+    return RayBackend(workers, address, gpus) if name == "ray" else LocalBackend(workers)
+
+
+def ray_resources(task: dict[str, Any]) -> dict[str, int]:
+    """The Ray resources of a task: one CPU; a stack on CUDA one GPU as well (a run alone
+    asks for none: runs share a machine's GPU, as before)."""
+    if "members" in task and str(task["config"].get("device", "")).startswith("cuda"):
+        return {"num_cpus": 1, "num_gpus": 1}
+    return {"num_cpus": 1}
 
 
 def cpu_count() -> int:
@@ -111,9 +122,10 @@ def _died(exitcode: int) -> dict[str, Any]:
 
 
 class RayBackend:
-    """Each run a Ray task (`num_cpus=1`) calling `run_one`, on a local instance or a cluster."""
+    """Each unit a Ray task (`ray_resources`) calling `run_task`, on a local instance or a
+    cluster."""
 
-    def __init__(self, workers: int | None, address: str | None) -> None:
+    def __init__(self, workers: int | None, address: str | None, gpus: bool = False) -> None:
         try:
             import ray
         except ImportError:
@@ -136,12 +148,19 @@ class RayBackend:
                 raise UserError(f"cannot start Ray{at}: {one_line(error, with_type=True)}"
                                 ) from None
             self._started = True
-        self.limit = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
-        self._task = ray.remote(num_cpus=1, max_retries=0)(run_one)
+        resources = ray.cluster_resources()
+        if gpus and resources.get("GPU", 0) < 1:
+            if self._started:
+                ray.shutdown()
+            raise UserError("--device cuda: the Ray cluster has no GPU (ray start --num-gpus, "
+                            "or --device cpu)")
+        self.limit = workers or max(1, int(resources.get("CPU", 1)))
+        self._task = ray.remote(num_cpus=1, max_retries=0)(run_task)
         self._running: dict[Any, str] = {}  # object ref -> name
 
     def start(self, task: dict[str, Any]) -> None:
-        self._running[self._task.remote(task)] = task["name"]
+        ref = self._task.options(**ray_resources(task)).remote(task)
+        self._running[ref] = task["name"]
 
     def wait(self, timeout: float) -> list[tuple[str, dict[str, Any] | None]]:
         ray = self._ray
@@ -156,7 +175,7 @@ class RayBackend:
                 result = ray.get(ref)
             except ray.exceptions.TaskCancelledError:
                 result = None  # stopped by the sweep
-            except ray.exceptions.RayError as error:  # the worker died (run_one never raises)
+            except ray.exceptions.RayError as error:  # the worker died (run_task never raises)
                 result = {"status": "failed", "error": one_line(error, with_type=True),
                           "traceback": None,
                           "died": True}
@@ -178,12 +197,12 @@ class RayBackend:
 
 
 def _process_main(task: dict[str, Any], results: Any) -> None:
-    """The local backend's worker process: one run, its result sent back over a pipe."""
+    """The local backend's worker process: one unit, its result sent back over a pipe."""
     # Its own process group: a Ctrl-C in the terminal reaches only the sweep, which stops
     # each run with one SIGTERM (a second signal during the checkpoint would cut it short).
     os.setpgrp()
     _stop_when_parent_dies()
-    result = run_one(task)
+    result = run_task(task)
     with contextlib.suppress(OSError):  # the sweep is gone (SIGKILL): the run is saved anyway
         results.send(result)
 

@@ -124,7 +124,7 @@ def expand(spec: SweepSpec | Mapping[str, Any]) -> list[SweepRun]:
         values = {k: v for k, v in values.items() if k not in optional or k in own}
         # The name is built from the checked values (0.0003 and "3e-4" are one value).
         config = _config(spec, values)
-        name = ",".join(f"{k}={_name_value(getattr(config, k))}" for k in values) or "base"
+        name = ",".join(f"{k}={name_value(getattr(config, k))}" for k in values) or "base"
         if len(name) > _MAX_NAME:
             raise UserError(f"{spec.source}: run name too long ({len(name)} characters): "
                             f"use fewer or shorter grid values")
@@ -162,11 +162,12 @@ def _plain(value: Any) -> Any:
     return value
 
 
-def _name_value(value: Any) -> str:
+def name_value(value: Any) -> str:
+    """A grid value as it appears in a run's name."""
     if isinstance(value, bool) or value is None:
         return str(value).lower()
     if isinstance(value, list | tuple):
-        return "-".join(_name_value(v) for v in value)
+        return "-".join(name_value(v) for v in value)
     if isinstance(value, Mapping):
-        return "_".join(f"{k}-{_name_value(v)}" for k, v in value.items())
+        return "_".join(f"{k}-{name_value(v)}" for k, v in value.items())
     return _NAME_UNSAFE.sub("_", str(value)) or "_"

@@ -1,14 +1,17 @@
-"""One run of a sweep, in a worker process: `run_one` trains, resumes or skips it.
+"""One unit of a sweep, in a worker process: `run_one` trains, resumes or skips one run,
+`run_stack` a stack of runs that differ only in seed (`--batched`), as one stacked learner.
 
-`run_one` is the worker function of both backends (a fresh `spawn`ed process per run with the
-local backend, a Ray task with the Ray backend), so one run's failure or crash fails that run
-only. A run directory is "new", "partial" (it has no summary.json: resume it from its newest
-checkpoint) or "done" (`run_state`); one that holds something else is refused.
+`run_task` (either of them) is the worker function of both backends (a fresh `spawn`ed process
+per unit with the local backend, a Ray task with the Ray backend), so one unit's failure or
+crash fails that unit only. A run directory is "new", "partial" (it has no summary.json: resume
+it from its newest checkpoint) or "done" (`run_state`); one that holds something else is
+refused.
 """
 
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import signal
 import socket
@@ -22,13 +25,15 @@ from typing import TYPE_CHECKING, Any
 
 from mintime.errors import TrainingDiverged, UserError
 from mintime.runtime import STOP_SIGNALS, configure_torch, one_line, stop_signals
+from mintime.sweep.stacking import STACK_FILE
 
 if TYPE_CHECKING:
     from mintime.config import TrainConfig
 
 
 def trainer() -> ModuleType:
-    """Where the sweep's runs are trained: the module with `train`, `resume` and `check_task`
+    """Where the sweep's runs are trained: the module with `train`, `resume`, `train_stacked`
+    and `check_task`
     (imported when first used, so that importing the sweep imports no trainer)."""
     from mintime import training as module
 
@@ -56,6 +61,51 @@ def run_state(path: Path, config: TrainConfig) -> str:
         raise UserError(f"{path} holds a run with another config than the sweep's; move it "
                         f"away to rerun it")
     return "done" if (path / "summary.json").is_file() else "partial"
+
+
+def stack_group(path: Path) -> tuple[str, ...] | None:
+    """The names of the runs of the stacked group whose member `path` is (its stack.json's
+    run_dirs), or None for a directory that holds no stack.json."""
+    try:
+        record = json.loads((path / STACK_FILE).read_text())
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError) as error:
+        raise UserError(f"{path / STACK_FILE} is unreadable ({error}); move the run away to "
+                        f"rerun it") from None
+    return tuple(Path(p).name for p in record.get("run_dirs", ()))
+
+
+def diverged(path: Path) -> str | None:
+    """The message of a finished run that a non-finite loss stopped (a seed of a stack: its
+    summary.json says "diverged"), else None."""
+    try:
+        summary = json.loads((path / "summary.json").read_text())
+    except (OSError, ValueError):
+        return None
+    message = summary.get("diverged") if isinstance(summary, dict) else None
+    return None if message is None else f"diverged: {message}"
+
+
+def stack_refusal(config: TrainConfig) -> str | None:
+    """Why runs of `config` cannot be trained as a stack (`training.train_stacked` takes only
+    `--mode sync` runs of vector-observation tasks), or None when they can."""
+    if config.mode != "sync":
+        return f"mode {config.mode}; only sync runs stack"
+    import gymnasium as gym
+
+    from mintime.registry import make
+
+    options = config.env_options()
+    if options.get("time_limit") == "auto":
+        options["time_limit"] = 1
+    env = make(config.env, formulation=config.formulation, **options)
+    try:
+        if isinstance(env.observation_space, gym.spaces.Dict):
+            return f"{config.env} is a pixel task; only vector observations stack"
+    finally:
+        env.close()
+    return None
 
 
 def _leftover(path: Path) -> bool:
@@ -90,7 +140,74 @@ def run_one(task: dict[str, Any]) -> dict[str, Any]:
         return {"status": status, "error": None, "traceback": None}
 
 
-def _train_or_resume(task: dict[str, Any]) -> str:
+def run_task(task: dict[str, Any]) -> dict[str, Any]:
+    """The backends' worker function: a stack (`task["members"]`) or one run. Never raises."""
+    return run_stack(task) if "members" in task else run_one(task)
+
+
+def run_stack(task: dict[str, Any]) -> dict[str, Any]:
+    """Train or resume a stack of runs that differ only in seed as one stacked learner
+    (`training.train_stacked`); never raises.
+
+    `task`: {"name", "log", "config" (the runs' TrainConfig dict, any seed), "members": [{"name",
+    "run_dir", "seed"}]}. Returns {"runs": {name: {"status", "error", "traceback"}}} for every
+    member that was not finished before. A stopped group's members are "interrupted"; an
+    exception fails every member it left unfinished; a seed that diverged fails alone.
+    """
+    members = task["members"]
+    with _output_to(Path(task["log"])), _stop_on_signals():
+        print(f"=== {time.strftime('%Y-%m-%d %H:%M:%S')} {task['name']}: stack of "
+              f"{len(members)} seeds on {socket.gethostname()} (pid {os.getpid()})", flush=True)
+        before: dict[str, str] = {}  # each member's state before: new, partial or done
+        codes: dict[int, int] = {}
+        try:
+            codes = _train_stack(task, before)
+        except (_Stopped, KeyboardInterrupt):
+            print("stopped outside its training loop; rerun the sweep to continue", flush=True)
+            failure: dict[str, Any] = {"status": "interrupted", "error": None,
+                                       "traceback": None}
+        except Exception as error:
+            trace = traceback.format_exc()
+            print(trace, file=sys.stderr, flush=True)
+            failure = {"status": "failed", "error": error_line(error), "traceback": trace}
+        else:
+            failure = {"status": "interrupted", "error": None, "traceback": None}
+        runs = {}
+        for member in members:
+            path = Path(member["run_dir"])
+            if before.get(member["name"]) == "done":
+                continue
+            if (path / "summary.json").is_file():
+                message = diverged(path) or (
+                    "diverged" if codes.get(member["seed"], 0) != 0 else None)
+                runs[member["name"]] = (
+                    {"status": "failed", "error": message, "traceback": message}
+                    if message else {"status": "resumed" if before.get(member["name"]) ==
+                                     "partial" else "done", "error": None, "traceback": None})
+            else:  # the training loop returns without summary.json when a signal stopped it
+                runs[member["name"]] = dict(failure)
+        print("=== " + ", ".join(f"{n}: {r['status']}" for n, r in runs.items()), flush=True)
+        return {"runs": runs}
+
+
+def _train_stack(task: dict[str, Any], before: dict[str, str]) -> dict[int, int]:
+    """Train the stack; returns each seed's exit status, and puts each member's state before
+    ("new", "partial", "done") in `before`."""
+    config = _task_config(task)
+    seeds = [member["seed"] for member in task["members"]]
+    paths = [Path(member["run_dir"]) for member in task["members"]]
+    for member, path in zip(task["members"], paths, strict=True):
+        before[member["name"]] = run_state(path, config.replace(seed=member["seed"]))
+        if before[member["name"]] == "new":
+            _clear_leftovers(path)
+    print(f"stacked seeds {', '.join(map(str, seeds))} on device {config.device}: "
+          + ", ".join(f"{p.name} {before[m['name']]}"
+                      for m, p in zip(task["members"], paths, strict=True)), flush=True)
+    return trainer().train_stacked(config, seeds, paths, quiet=True)
+
+
+def _task_config(task: dict[str, Any]) -> TrainConfig:
+    """The task's config; torch on one thread when the config leaves `threads` unset."""
     import torch
 
     from mintime.config import TrainConfig
@@ -100,6 +217,21 @@ def _train_or_resume(task: dict[str, Any]) -> str:
         # N runs on N cores: one torch thread each (oversubscribed torch threads collapse).
         configure_torch(1)
     print(f"torch threads: {torch.get_num_threads()}", flush=True)
+    return config
+
+
+def _clear_leftovers(path: Path) -> None:
+    """Empty the directory of a run killed while being created (`_leftover`s only)."""
+    if path.exists():
+        for leftover in path.iterdir():
+            if leftover.is_dir():
+                leftover.rmdir()
+            else:
+                leftover.unlink()
+
+
+def _train_or_resume(task: dict[str, Any]) -> str:
+    config = _task_config(task)
     path = Path(task["run_dir"])
     state = run_state(path, config)
     if state == "done":
@@ -109,12 +241,7 @@ def _train_or_resume(task: dict[str, Any]) -> str:
         trainer().resume(path, quiet=True)
         finished = "resumed"
     else:
-        if path.exists():
-            for leftover in path.iterdir():  # of a run killed while being created
-                if leftover.is_dir():
-                    leftover.rmdir()
-                else:
-                    leftover.unlink()
+        _clear_leftovers(path)
         print(f"starting {path}", flush=True)
         trainer().train(config, path, quiet=True)
         finished = "done"
