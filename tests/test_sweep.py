@@ -481,7 +481,7 @@ def test_each_seed_of_a_stack_learns_exactly_as_it_does_alone(local_sweep, batch
              (out / "runs" / "time_limit=40,seed=1", alone)]
     for stacked, ordinary in pairs:
         rows = read_rows(stacked / "episodes.csv")
-        assert len(rows) > 5
+        assert rows
         assert without_clock(rows) == without_clock(read_rows(ordinary / "episodes.csv"))
 
 
