@@ -378,8 +378,7 @@ def test_runs_that_cannot_be_stacked_train_alone_with_one_warning_line():
                      ("time_limit=40,seed=0", (0,), False), ("time_limit=40,seed=1", (1,), False)]
     assert warnings == ["time_limit=40,seed=0-1: cannot be stacked (mode async); trained one "
                         "run at a time"]
-    assert sweep_worker.stack_refusal(runs[0].config.replace(mode="async")).startswith(
-        "mode async")
+    assert "--mode async" in sweep_worker.stack_refusal(runs[0].config.replace(mode="async"))
     assert sweep_worker.stack_refusal(runs[0].config) is None
     assert "pixel task" in sweep_worker.stack_refusal(
         TrainConfig(env="visual-reacher-easy", formulation="guiding"))

@@ -89,9 +89,12 @@ def diverged(path: Path) -> str | None:
 
 def stack_refusal(config: TrainConfig) -> str | None:
     """Why runs of `config` cannot be trained as a stack (`training.train_stacked` takes only
-    `--mode sync` runs of vector-observation tasks), or None when they can."""
-    if config.mode != "sync":
-        return f"mode {config.mode}; only sync runs stack"
+    `--mode sync` runs of vector-observation tasks: `check_stackable`, and a pixel task's
+    observations are images), or None when they can. Found before any file is written."""
+    try:
+        trainer().check_stackable(config)
+    except UserError as error:
+        return str(error)
     import gymnasium as gym
 
     from mintime.registry import make
@@ -198,8 +201,9 @@ def _train_stack(task: dict[str, Any], before: dict[str, str]) -> dict[int, int]
     paths = [Path(member["run_dir"]) for member in task["members"]]
     for member, path in zip(task["members"], paths, strict=True):
         before[member["name"]] = run_state(path, config.replace(seed=member["seed"]))
-        if before[member["name"]] == "new":
-            _clear_leftovers(path)
+        if before[member["name"]] == "new" and path.exists():
+            _clear_leftovers(path)  # a new member of a stack has no directory yet
+            path.rmdir()
     print(f"stacked seeds {', '.join(map(str, seeds))} on device {config.device}: "
           + ", ".join(f"{p.name} {before[m['name']]}"
                       for m, p in zip(task["members"], paths, strict=True)), flush=True)
