@@ -404,14 +404,14 @@ def test_a_stack_that_raises_fails_its_unfinished_seeds_and_a_diverged_seed_fail
     class Broken:
         @staticmethod
         def train_stacked(config, seeds, run_dirs, quiet=False, own_process=True):
+            for path in run_dirs:  # new runs: train_stacked makes their directories
+                Path(path).mkdir(exist_ok=True)
             (Path(run_dirs[0]) / "summary.json").write_text(
                 json.dumps({"diverged": "non-finite critic loss at step 120"}))
             if len(seeds) == 3:
                 raise RuntimeError("CUDA error: out of memory")
             return {0: 1, 1: 0, 2: 0}
 
-    for m in members:
-        Path(m["run_dir"]).mkdir()
     monkeypatch.setattr(sweep_worker, "trainer", lambda: Broken)
     monkeypatch.setattr(sweep_worker, "run_state", lambda path, config: "new")
     result = run_stack(task)["runs"]

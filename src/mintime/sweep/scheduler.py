@@ -271,8 +271,9 @@ def _schedule(pool: Backend, todo: deque, results: dict[str, RunResult],
                 started[task["name"]] = time.monotonic()
                 tasks[task["name"]] = task
                 for name in _members(task):
-                    results[name].status = "running"
-                    results[name].stack = task["name"] if "members" in task else None
+                    if results[name].status == "pending":  # not a finished member of a stack
+                        results[name].status = "running"
+                        results[name].stack = task["name"] if "members" in task else None
             for name, outcome in pool.wait(timeout=0.25):
                 task = tasks.pop(name)
                 wall = time.monotonic() - started.pop(name)
