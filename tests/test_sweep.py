@@ -10,6 +10,7 @@ import signal
 from pathlib import Path
 
 import pytest
+import torch
 import yaml
 
 from mintime.cli import main
@@ -29,7 +30,6 @@ from mintime.sweep import (
 from mintime.sweep import worker as sweep_worker
 from mintime.sweep.backends import ray_resources
 from tests.helpers import (
-    finish,
     one_line_error,
     read_rows,
     spawn,
@@ -294,12 +294,21 @@ def test_interrupted_sweep_resumes_skipping_done_runs(tmp_path):
 
 
 # -- Ray ----------------------------------------------------------------------------------
-def test_ray_backend_runs_a_sweep_on_a_local_ray_instance(tmp_path):
-    spec = write_spec(tmp_path / "s.yaml", {"seed": [0, 1]}, threads=1)
-    out = tmp_path / "out"
+@pytest.fixture(scope="module")
+def ray_sweep(tmp_path_factory):
+    """Seeds 0 and 1 (time limit 20), each run a Ray task; seed 1 is also the batched
+    sweep's ordinary twin."""
+    root = tmp_path_factory.mktemp("ray")
+    spec = write_spec(root / "s.yaml", {"seed": [0, 1]}, threads=1)
+    out = root / "out"
     process = spawn("sweep", str(spec), "--out", str(out), "--backend", "ray", "--workers", "2",
                     "--quiet", stdout=True)
     stdout, stderr = process.communicate(timeout=300)
+    return spec, out, process, stdout, stderr
+
+
+def test_ray_backend_runs_a_sweep_on_a_local_ray_instance(ray_sweep):
+    spec, out, process, stdout, stderr = ray_sweep
     assert process.returncode == 0, stderr
     assert "2 runs: 2 done" in stdout
     assert statuses(out) == {"seed=0": "done", "seed=1": "done"}
@@ -432,23 +441,16 @@ BATCHED = {"time_limit": [20, 40], "seed": [0, 1]}
 
 
 @pytest.fixture(scope="module")
-def batched_sweep(local_sweep, tmp_path_factory):
-    """Two stacks of seeds 0 and 1 (time limits 20 and 40), on CPU; beside them, seed 1 at
-    time limit 40 trained alone by an ordinary sweep (seed 0 of each: `local_sweep`'s)."""
-    root = tmp_path_factory.mktemp("batched")
-    alone = spawn("sweep", str(write_spec(root / "alone.yaml", {"time_limit": [40],
-                                                                "seed": [1]})),
-                  "--out", str(root / "alone"), "--device", "cpu", "--workers", "1", "--quiet")
-    out = root / "out"
+def batched_sweep(tmp_path_factory):
+    """Two stacks of seeds 0 and 1 (time limits 20 and 40), on CPU, two at a time."""
+    out = tmp_path_factory.mktemp("batched") / "out"
     result = run_sweep({"base": BASE, "grid": BATCHED}, out, workers=2, quiet=True,
                        batched=True, device="cpu")
-    code, stderr = finish(alone, timeout=600)
-    assert code == 0, stderr
-    return out, result, root / "alone" / "runs" / "time_limit=40,seed=1"
+    return out, result
 
 
 def test_batched_sweep_trains_stacks_into_ordinary_run_directories(batched_sweep):
-    out, result, _ = batched_sweep
+    out, result = batched_sweep
     expected = expand({"base": {**BASE, "device": "cpu"}, "grid": BATCHED})
     assert [(r.name, r.status, r.stack) for r in result.runs] == [
         (f"time_limit={t},seed={s}", "done", f"time_limit={t},seed=0-1")
@@ -469,23 +471,46 @@ def test_batched_sweep_trains_stacks_into_ordinary_run_directories(batched_sweep
                      r"[\d,]+ env steps/s", table), table
 
 
-def test_each_seed_of_a_stack_learns_exactly_as_it_does_alone(local_sweep, batched_sweep):
-    """The issue's promise: seed k of a stack is the ordinary run with seed k."""
+def test_each_seed_of_a_stack_learns_exactly_as_it_does_alone(local_sweep, ray_sweep,
+                                                            batched_sweep):
+    """The issue's promise: seed k of a stack is the ordinary run with seed k (here: the
+    local sweep's runs of seed 0 at time limits 20 and 40, the Ray sweep's of seed 1 at 20,
+    each trained alone in its own process)."""
     single, _ = local_sweep
-    out, _, alone = batched_sweep
+    out, _ = batched_sweep
     pairs = [(out / "runs" / "time_limit=20,seed=0", single / "runs" /
               "formulation=min-time,time_limit=20"),
              (out / "runs" / "time_limit=40,seed=0", single / "runs" /
               "formulation=min-time,time_limit=40"),
-             (out / "runs" / "time_limit=40,seed=1", alone)]
+             (out / "runs" / "time_limit=20,seed=1", ray_sweep[1] / "runs" / "seed=1")]
+    clock = {"wall_time", "steps_per_second", "stack"}
     for stacked, ordinary in pairs:
-        rows = read_rows(stacked / "episodes.csv")
-        assert rows
-        assert without_clock(rows) == without_clock(read_rows(ordinary / "episodes.csv"))
+        assert without_clock(read_rows(stacked / "episodes.csv")) == without_clock(
+            read_rows(ordinary / "episodes.csv"))
+        summaries = [{k: v for k, v in json.loads((d / "summary.json").read_text()).items()
+                      if k not in clock} for d in (stacked, ordinary)]
+        assert summaries[0] == summaries[1] and summaries[0]["updates"] > 0
+        # ...and the policy it learnt: the newest snapshot's weights, tensor for tensor
+        policies = [_tensors(torch.load(sorted((d / "snapshots").glob("step_*.pt"))[-1],
+                                        map_location="cpu", weights_only=False)["policy"])
+                    for d in (stacked, ordinary)]
+        assert policies[0].keys() == policies[1].keys() and len(policies[0]) > 4
+        for key, value in policies[0].items():
+            other = policies[1][key]
+            assert torch.equal(value, other) if torch.is_tensor(value) else value == other, key
+    assert any(read_rows(stacked / "episodes.csv") for stacked, _ in pairs)
+
+
+def _tensors(tree, path=""):
+    """A nested state dict as {path: leaf}, the config left out (its device differs)."""
+    if isinstance(tree, dict):
+        return {k: v for key, sub in tree.items() if key != "config"
+                for k, v in _tensors(sub, f"{path}/{key}").items()}
+    return {path: tree}
 
 
 def test_rerun_of_a_batched_sweep_skips_every_run(batched_sweep, capsys):
-    out, _, _ = batched_sweep
+    out, _ = batched_sweep
     before = tree_digest(out / "runs")
     spec = write_spec(out.parent / "again.yaml", BATCHED)
     assert sweep(str(spec), "--out", str(out), "--batched", "--device", "cpu", "--quiet") == 0
