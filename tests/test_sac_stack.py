@@ -239,7 +239,8 @@ def test_load_seed_state_dicts_rejects_what_does_not_fit() -> None:
     with pytest.raises(UserError, match="seed 2's agent state is for obs_dim=6"):
         stack.load_seed_state_dicts([*good[:2], other_dims])
     wide = SAC(OBS, ACT, SACConfig(hidden=(32, 64))).state_dict()
-    with pytest.raises(UserError, match=r"seed 1's agent state: actor weights\.1 is \(1, 32, 64\)"):
+    with pytest.raises(UserError, match=r"seed 1's agent state does not fit this run: "
+                       r"actor weights\.1 is \(1, 32, 64\)"):
         stack.load_seed_state_dicts([good[0], wide, good[2]])
     single = SAC(OBS, ACT, SMALL)  # an unstacked agent: the same checks
     state = single.state_dict()

@@ -35,6 +35,11 @@ POLICY_KEYS = ("obs_dim", "act_dim", "config", "actor", "critic", "log_alpha")
 STATE_KEYS = (*POLICY_KEYS[:-1], "target_critic", "log_alpha", *OPTIMIZERS, *GENERATORS)
 
 
+
+def _unfit(k: int, what: str) -> UserError:
+    """The one-line refusal of seed k's saved agent state."""
+    return UserError(f"seed {k}'s agent state does not fit this run: {what}")
+
 def seed_shape(t: torch.Tensor, n: int) -> tuple[int, ...]:
     """The shape of one seed's part of a stacked tensor: ``(r, ...)`` of ``(n * r, ...)``;
     ``()`` of ``log_alpha``'s ``(n,)`` (a single agent's temperature is 0-d)."""
@@ -136,7 +141,7 @@ def _stacked(parts: Sequence[torch.Tensor], like_: torch.Tensor, what: str) -> t
     for k, part in enumerate(parts):
         if not isinstance(part, torch.Tensor) or tuple(part.shape) != want:
             got = tuple(part.shape) if isinstance(part, torch.Tensor) else type(part).__name__
-            raise UserError(f"seed {k}'s agent state: {what} is {got}, this agent's is {want}")
+            raise _unfit(k, f"{what} is {got}, this agent's is {want}")
     return torch.stack([p.detach().reshape(-1).to(like_.device, like_.dtype) for p in parts]
                        ).reshape(like_.shape)
 
@@ -150,19 +155,17 @@ def _stacked_optimizer(states: Sequence[Mapping[str, Any]], key: str,
     stacked: dict[int, dict[str, Any]] = {}
     for k, state in enumerate(states):
         if len(groups[k]) != 1 or list(groups[k][0]["params"]) != list(range(count)):
-            raise UserError(f"seed {k}'s agent state: {key} is not one group of {count} "
-                            "parameters")
+            raise _unfit(k, f"{key} is not one group of {count} parameters")
         if settings[k] != settings[0]:
-            raise UserError(f"seed {k}'s agent state: {key} has other settings than seed 0's")
+            raise _unfit(k, f"{key} has other settings than seed 0's")
         for j, moments in state[key]["state"].items():
             if not 0 <= int(j) < count:
-                raise UserError(f"seed {k}'s agent state: {key} has state for parameter {j}")
+                raise _unfit(k, f"{key} has state for parameter {j}")
             for name, t in moments.items():
                 want = () if name == "step" else shapes[int(j)]
                 if not isinstance(t, torch.Tensor) or tuple(t.shape) != want:
                     got = tuple(t.shape) if isinstance(t, torch.Tensor) else type(t).__name__
-                    raise UserError(f"seed {k}'s agent state: {key} {name} [{j}] is {got}, "
-                                    f"this agent's is {want}")
+                    raise _unfit(k, f"{key} {name} [{j}] is {got}, this agent's is {want}")
             stacked[k * count + int(j)] = dict(moments)
     group = {**copy.deepcopy(groups[0][0]), "params": list(range(len(states) * count))}
     return {"state": stacked, "param_groups": [group]}
@@ -189,7 +192,7 @@ def stack(states: Sequence[Mapping[str, Any]], own: Mapping[str, Any]) -> dict[s
     for net in NETS:
         for k, state in enumerate(normalised):
             if set(state[net]) != set(own[net]):
-                raise UserError(f"seed {k}'s agent state: {net} has parameters "
+                raise _unfit(k, f"{net} has parameters "
                                 f"{sorted(state[net])}, this agent's {sorted(own[net])}")
         out[net] = {name: _stacked([s[net][name] for s in normalised], t, f"{net} {name}")
                     for name, t in own[net].items()}
