@@ -254,7 +254,7 @@ def train_stacked(config: TrainConfig, seeds: Sequence[int], run_dirs: Sequence[
         statuses.update(_resume_stack(members, quiet, own_process))
     if fresh:
         statuses.update(_new_stack(config, fresh, quiet, own_process))
-    return statuses
+    return {seed: statuses[seed] for seed in seeds}  # (in the caller's order)
 
 
 def check_stackable(config: TrainConfig) -> None:
