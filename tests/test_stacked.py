@@ -18,8 +18,8 @@ from mintime.errors import UserError
 from mintime.learner import Learner, StackedLearner, seeds
 from mintime.registry import make
 from mintime.rundir import RunDir
-from mintime.training import train, train_stacked
-from tests.helpers import finish, read_rows, spawn, wait_for, without_clock
+from mintime.training import resume, train, train_stacked
+from tests.helpers import read_rows, wait_for, without_clock
 
 SEEDS = (0, 1, 2)
 #: Short dot-reacher runs with small networks; seeds time out at different moments, so their
@@ -147,17 +147,17 @@ def test_a_killed_stack_resumes_exactly_and_a_diverging_seed_stops_alone(runs, t
         for d in dirs:
             subprocess.run(["cp", "-r", str(d), str(copies[name])], check=True)
 
-    # The group resumes: every seed's episodes.csv is the uninterrupted stack's.
-    status, err = finish(spawn_stack(dirs), timeout=300)
-    assert status == 0, err
+    # The group resumes (here, in this process): every seed's episodes.csv is the
+    # uninterrupted stack's.
+    assert train_stacked(CONFIG, SEEDS, dirs, quiet=True) == {s: 0 for s in SEEDS}
     for s, d in zip(SEEDS, dirs, strict=True):
         assert no_clock(d / "episodes.csv") == no_clock(runs / f"stack-{s}" / "episodes.csv")
 
-    # One member continued alone (mintime train --resume, its newest checkpoint) is its
+    # One member continued alone (`mintime train --resume`'s resume, from its newest
+    # checkpoint) is its
     # single run.
     alone = copies["alone"] / "stack-1"
-    status, err = finish(spawn("train", "--resume", str(alone), "--quiet"), timeout=300)
-    assert status == 0, err
+    assert resume(alone, quiet=True) == 0
     assert no_clock(alone / "episodes.csv") == no_clock(runs / "single-1" / "episodes.csv")
 
     # Seed 1's critic poisoned in the checkpoint the group resumes from: seed 1 is stopped
