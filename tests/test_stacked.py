@@ -154,8 +154,7 @@ def test_a_killed_stack_resumes_exactly_and_a_diverging_seed_stops_alone(runs, t
         assert no_clock(d / "episodes.csv") == no_clock(runs / f"stack-{s}" / "episodes.csv")
 
     # One member continued alone (`mintime train --resume`'s resume, from its newest
-    # checkpoint) is its
-    # single run.
+    # checkpoint) is its single run.
     alone = copies["alone"] / "stack-1"
     assert resume(alone, quiet=True) == 0
     assert no_clock(alone / "episodes.csv") == no_clock(runs / "single-1" / "episodes.csv")
